@@ -1,0 +1,28 @@
+# Two commands: `make bench` and `make test`. Each creates .venv from a fresh clone,
+# installs the pinned dependency set (constraints.txt), then runs.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SUITES ?= default
+PRESET ?= smoke
+
+.PHONY: install bench test clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# The default suites (those with `default = true`), at their smoke preset, into results/.
+bench: $(STAMP)
+	$(BIN)/jaxplan bench $(SUITES) --preset $(PRESET)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
+
+clean:
+	rm -rf $(VENV)

@@ -1,0 +1,1 @@
+"""Pure-JAX environments with a functional, vmappable API (see envs.core)."""

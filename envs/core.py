@@ -1,0 +1,73 @@
+"""The functional environment API every jaxplan environment implements (gymnax 1.0 style).
+
+An environment object holds no mutable state: it is a namespace of pure functions.
+
+    obs, state = env.reset(key, params)
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+``state`` and ``params`` are ``flax.struct`` dataclasses (pytrees), so both can be
+``jax.vmap``-ed (params too: a sweep may vmap over physics constants or level banks).
+Static settings (sizes, modes) are fields marked ``pytree_node=False``. ``step`` does not
+reset: auto-reset is a wrapper (``envs.wrappers.AutoReset``), applied once for all envs.
+
+``terminated`` means the MDP reached a terminal state (no bootstrap); ``truncated`` means
+the episode was cut by a time limit (bootstrap from the next observation).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Generic, TypeVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.spaces import Space
+
+TState = TypeVar("TState")
+TParams = TypeVar("TParams")
+PyTree = Any
+StepResult = tuple[PyTree, Any, jax.Array, jax.Array, jax.Array, dict[str, Any]]
+
+
+@struct.dataclass
+class EnvParams:
+    """Base class for environment parameters (episode limit shared by all envs)."""
+
+    max_steps: int = struct.field(pytree_node=False, default=200)
+
+
+class Environment(Generic[TState, TParams]):
+    """Base class: subclasses implement ``reset``, ``step``, spaces and ``render``."""
+
+    name: str = "Environment"
+
+    @property
+    def default_params(self) -> TParams:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def reset(self, key: jax.Array, params: TParams) -> tuple[PyTree, TState]:
+        raise NotImplementedError
+
+    def step(
+        self, key: jax.Array, state: TState, action: jax.Array, params: TParams
+    ) -> StepResult:
+        raise NotImplementedError
+
+    def observation_space(self, params: TParams) -> Space:
+        raise NotImplementedError
+
+    def action_space(self, params: TParams) -> Space:
+        raise NotImplementedError
+
+    def render(self, state: TState, params: TParams) -> np.ndarray:
+        """An RGB image, uint8 of shape (H, W, 3), of one (unbatched) state."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+def as_bool(x: Any) -> jax.Array:
+    return jnp.asarray(x, dtype=jnp.bool_)

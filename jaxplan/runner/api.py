@@ -1,0 +1,71 @@
+"""The seam between the runner and a suite's code.
+
+A suite is a TOML file in ``benchmarks/`` that names a Python module (``module = ...``).
+That module implements::
+
+    ALGORITHMS: tuple[str, ...]   # allowed names, used to validate suite files
+    SETTINGS: tuple[str, ...]
+    VARIANTS: tuple[str, ...]
+
+    def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult: ...
+
+and optionally ``write_artifacts(records, out_dir, preset_name, options)`` (figures) and
+``format_table(records, suite, preset_name) -> str`` (a custom table.md).
+
+``run_configuration`` trains/measures one (algorithm, setting, variant) for all of
+``cfg.seeds`` at once, normally through ``ctx.run_seeds(train, cfg.seeds)``, which
+vmaps ``train(key) -> metrics`` over the seeds, shards them over the local devices,
+compiles once and reports compile and run seconds separately.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One cell of a suite's sweep; ``options`` are the preset's free-form settings."""
+
+    suite: str
+    preset: str
+    algorithm: str
+    setting: str
+    variant: str
+    seeds: tuple[int, ...]
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return f"{self.algorithm}/{self.setting}/{self.variant}"
+
+
+@dataclass
+class SeedRun:
+    """What ``RunContext.run_seeds`` returns: outputs stacked over seeds (NumPy)."""
+
+    outputs: Any
+    compile_seconds: float
+    run_seconds: float
+
+
+@dataclass
+class ConfigurationResult:
+    """Per-seed metrics (one dict of numbers per seed, in ``cfg.seeds`` order)."""
+
+    metrics: Sequence[Mapping[str, float]]
+    compile_seconds: float
+    run_seconds: float
+    # Anything else worth keeping (learning curves, ...): JSON-serialisable, stored in
+    # results.json under "extras" keyed by the configuration label.
+    extras: Mapping[str, Any] = field(default_factory=dict)
+
+
+class RunContext(Protocol):
+    out_dir: Any  # pathlib.Path of this suite's results folder
+    cache_dir: Any  # pathlib.Path for datasets and checkpoints
+
+    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int]) -> SeedRun: ...
+
+    def progress(self, message: str) -> None: ...
