@@ -62,3 +62,31 @@ def is_legal(walls: jax.Array, pos: jax.Array, action: jax.Array) -> jax.Array:
     diagonal = (d[0] != 0) & (d[1] != 0)
     corner_ok = free_at(pos + jnp.array([1, 0]) * d) | free_at(pos + jnp.array([0, 1]) * d)
     return dest_ok & (~diagonal | corner_ok)
+
+
+# Embodied navigation (planners.md): pose (o, row, col), o indexes the direction list
+# MOVES[:8] (45 degrees apart). Actions: forward (move by MOVES[o]), backward (move by
+# -MOVES[o]; the reference disables it, so environments make it configurable), turn right
+# (o - 1 mod 8), turn left (o + 1 mod 8), done. Moves obey the corner rule above.
+NUM_ORIENTATIONS = 8
+EMBODIED_FORWARD, EMBODIED_BACKWARD, EMBODIED_TURN_RIGHT, EMBODIED_TURN_LEFT, EMBODIED_DONE = range(5)
+NUM_EMBODIED_ACTIONS = 5
+
+
+def embodied_translation(orientation: jax.Array, action: jax.Array) -> jax.Array:
+    """(drow, dcol) an embodied action moves by (zero for turns and done)."""
+    d = jnp.asarray(MOVES)[orientation % NUM_ORIENTATIONS]
+    sign = jnp.where(action == EMBODIED_FORWARD, 1, jnp.where(action == EMBODIED_BACKWARD, -1, 0))
+    return d * sign
+
+
+def embodied_rotation(orientation: jax.Array, action: jax.Array) -> jax.Array:
+    """The orientation after an embodied action."""
+    turn = jnp.where(action == EMBODIED_TURN_RIGHT, -1, jnp.where(action == EMBODIED_TURN_LEFT, 1, 0))
+    return (orientation + turn) % NUM_ORIENTATIONS
+
+
+def move_index(delta: jax.Array) -> jax.Array:
+    """Index into MOVES of a (drow, dcol) offset (8 = done for (0, 0))."""
+    m = jnp.asarray(MOVES)
+    return jnp.argmax(jnp.all(m == jnp.asarray(delta)[None, :], axis=1))
