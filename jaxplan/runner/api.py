@@ -9,8 +9,10 @@ That module implements::
 
     def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult: ...
 
-and optionally ``write_artifacts(records, out_dir, preset_name, options)`` (figures) and
-``format_table(records, suite, preset_name) -> str`` (a custom table.md).
+and optionally ``write_artifacts(records, out_dir, preset_name, options[, extras])``
+(figures; ``extras`` maps configuration labels to ConfigurationResult.extras) and
+``format_table(records, suite, preset_name) -> str`` (a custom table.md) and
+``validate_configuration(cfg)`` (raise ConfigError for bad options before anything runs).
 
 ``run_configuration`` trains/measures one (algorithm, setting, variant) for all of
 ``cfg.seeds`` at once, normally through ``ctx.run_seeds(train, cfg.seeds)``, which
@@ -66,6 +68,6 @@ class RunContext(Protocol):
     out_dir: Any  # pathlib.Path of this suite's results folder
     cache_dir: Any  # pathlib.Path for datasets and checkpoints
 
-    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int]) -> SeedRun: ...
+    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1) -> SeedRun: ...
 
     def progress(self, message: str) -> None: ...

@@ -1,0 +1,84 @@
+"""env-speed: environment steps per second, vmapped over a batch, auto-reset on.
+
+One configuration = (policy, environment, batch size). The measured program resets
+``batch`` environments and runs ``steps`` vmapped steps of a uniformly random policy in a
+``lax.scan`` through the AutoReset and EpisodeStatistics wrappers (the code path a
+training run uses). Compile time is measured apart; run time is the median of
+``repeats`` executions. steps_per_second = batch * steps / run seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jaxplan.errors import ConfigError
+from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+
+ALGORITHMS = ("random",)
+# setting -> (registry name, keyword arguments)
+ENVIRONMENTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "maze-fully-observable": ("Maze-v0", {}),
+    "maze-partially-observable": ("MazePartial-v0", {}),
+    "maze-embodied": ("MazeEmbodied-v0", {}),
+    "corridor-10": ("Corridor-v0", {"length": 10}),
+    "cartpole": ("CartPole-v1", {}),
+}
+SETTINGS = tuple(ENVIRONMENTS)
+BATCHES = (1, 16, 64, 256, 1024, 4096, 16384)
+VARIANTS = tuple(f"batch-{b}" for b in BATCHES)
+
+
+def batch_size(variant: str) -> int:
+    return int(variant.removeprefix("batch-"))
+
+
+def make_rollout(env: Any, params: Any, batch: int, steps: int):
+    """train(key) -> totals of a random-policy rollout of ``batch`` envs for ``steps`` steps."""
+    space = env.action_space(params)
+
+    def rollout(key: jax.Array) -> dict[str, jax.Array]:
+        k_reset, k_run = jax.random.split(key)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch), params)
+
+        def body(carry, _):
+            state, key = carry
+            key, k_act, k_step = jax.random.split(key, 3)
+            actions = jax.vmap(space.sample)(jax.random.split(k_act, batch))
+            _, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k_step, batch), state, actions, params
+            )
+            return (state, key), (reward.sum(), (terminated | truncated).sum())
+
+        _, (rewards, ends) = jax.lax.scan(body, (state, k_run), None, length=steps)
+        return {"reward_sum": rewards.sum(), "episodes": ends.sum()}
+
+    return rollout
+
+
+def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
+    from envs.registry import make
+    from envs.wrappers import wrap
+
+    steps = int(cfg.options.get("steps", 200))
+    repeats = int(cfg.options.get("repeats", 3))
+    if steps < 1 or repeats < 1:
+        raise ConfigError(f"env-speed options: steps and repeats must be >= 1, got {steps}, {repeats}")
+    batch = batch_size(cfg.variant)
+    name, kwargs = ENVIRONMENTS[cfg.setting]
+    env, params = make(name, **kwargs)
+    env = wrap(env, auto_reset=True, episode_statistics=True)
+    run = ctx.run_seeds(make_rollout(env, params, batch, steps), cfg.seeds, repeats=repeats)
+    n_seeds = len(cfg.seeds)
+    sps = batch * steps * n_seeds / run.run_seconds
+    metrics = [
+        {
+            "steps_per_second": sps,
+            "episodes_per_second": float(run.outputs["episodes"][i]) / run.run_seconds * n_seeds,
+            "compile_seconds": run.compile_seconds,
+        }
+        for i in range(n_seeds)
+    ]
+    return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds)

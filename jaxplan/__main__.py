@@ -1,0 +1,5 @@
+import sys
+
+from jaxplan.cli import main
+
+sys.exit(main())

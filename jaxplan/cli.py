@@ -1,0 +1,109 @@
+"""The ``jaxplan`` command line.
+
+    jaxplan list
+    jaxplan bench SUITE [SUITE ...] [--preset smoke|cpu|full] [--seeds N] [--out DIR] [--fresh]
+
+SUITE is a suite name (a file in benchmarks/), ``default`` (every default suite at its
+bench preset, what ``make bench`` runs), ``all``, or a path to a suite .toml file.
+Bad input gets one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from jaxplan.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, no usage dump
+        raise UserError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jaxplan", description="Benchmarks for differentiable planners and option-discovery RL.")
+    sub = p.add_subparsers(dest="command", metavar="{list,bench}")
+    sub.required = True
+    sub.add_parser("list", help="list suites and their presets")
+    b = sub.add_parser("bench", help="run suites and write results tables")
+    b.add_argument("suites", nargs="+", metavar="SUITE", help="suite name, 'default', 'all', or a .toml path")
+    b.add_argument("--preset", default=None, help="preset name (default: each suite's bench preset)")
+    b.add_argument("--seeds", default=None, help="number of seeds (overrides the preset)")
+    b.add_argument("--out", default="results", help="output folder (default: results)")
+    b.add_argument("--cache", default=None, help="dataset/checkpoint cache (default: $JAXPLAN_CACHE or ~/.cache/jaxplan)")
+    b.add_argument("--fresh", action="store_true", help="ignore a partial earlier run instead of resuming it")
+    return p
+
+
+def _positive_int(text: str, what: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise UserError(f"{what} must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise UserError(f"{what} must be a positive integer, got {text!r}")
+    return v
+
+
+def cmd_list() -> int:
+    from jaxplan.runner.suites import all_suites
+
+    for s in all_suites(check_module=False):
+        flag = " [default]" if s.default else ""
+        print(f"{s.name}{flag}: {s.description}")
+        for name, p in s.presets.items():
+            mark = " *" if name == s.bench_preset else ""
+            print(f"    {name}{mark}: {len(p.configurations)} configurations x {len(p.seeds)} seeds"
+                  + (f" - {p.description}" if p.description else ""))
+    print("(* = the preset `jaxplan bench default` / `make bench` runs)")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from jaxplan.runner.suites import all_suites, load_suite
+
+    seeds = None if args.seeds is None else tuple(range(_positive_int(args.seeds, "--seeds")))
+    jobs = []
+    for name in args.suites:
+        if name in ("default", "all"):
+            for s in all_suites():
+                if name == "all" or s.default:
+                    jobs.append((s, args.preset or s.bench_preset))
+        else:
+            s = load_suite(name)
+            jobs.append((s, args.preset or s.bench_preset))
+    for s, preset in jobs:  # validate everything before running anything
+        s.preset(preset)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+
+    from jaxplan.runner.bench import run_suite
+    from jaxplan.runner.seeds import init_distributed
+
+    init_distributed()
+    for s, preset in jobs:
+        run_suite(s, preset, out, seeds=seeds, fresh=args.fresh,
+                  cache_dir=Path(args.cache) if args.cache else None, argv=["jaxplan", *sys.argv[1:]])
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = _parser().parse_args(argv)
+        if args.command == "list":
+            return cmd_list()
+        return cmd_bench(args)
+    except UserError as e:
+        print(f"jaxplan: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxplan: interrupted; finished configurations are kept, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

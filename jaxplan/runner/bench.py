@@ -1,0 +1,216 @@
+"""Run a suite preset: every configuration, its seeds in one program, results to disk.
+
+Output goes to ``OUT/SUITE/`` (``OUT/SUITE/smoke/`` for the smoke preset, so a CI-sized
+run never overwrites a real one): results.json, runs.csv, table.md and whatever figures
+the suite's module writes. A run that is interrupted keeps its finished configurations in
+a hidden partial file and the next run of the same suite, preset and seeds resumes.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from jaxplan.errors import ConfigError, UserError
+from jaxplan.runner import results as res
+from jaxplan.runner.api import Configuration, ConfigurationResult, SeedRun
+from jaxplan.runner.provenance import now, provenance
+from jaxplan.runner.seeds import run_seeds
+from jaxplan.runner.suites import Preset, Suite
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("JAXPLAN_CACHE", Path.home() / ".cache" / "jaxplan"))
+
+
+def output_dir(out: Path, suite: Suite, preset: str) -> Path:
+    return out / suite.name / "smoke" if preset == "smoke" else out / suite.name
+
+
+@dataclass
+class Context:
+    """The RunContext handed to a suite's run_configuration (see jaxplan.runner.api)."""
+
+    out_dir: Path
+    cache_dir: Path
+    log: Callable[[str], None]
+
+    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1) -> SeedRun:
+        return run_seeds(train, seeds, repeats)
+
+    def progress(self, message: str) -> None:
+        self.log(f"    {message}")
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _check_result(cfg: Configuration, result: Any) -> ConfigurationResult:
+    if not isinstance(result, ConfigurationResult):
+        raise TypeError(f"{cfg.label}: run_configuration must return a ConfigurationResult")
+    if len(result.metrics) != len(cfg.seeds):
+        raise TypeError(f"{cfg.label}: {len(result.metrics)} metric dicts for {len(cfg.seeds)} seeds")
+    return result
+
+
+def _short(metrics: Sequence[Mapping[str, float]]) -> str:
+    names = list(metrics[0])[:3] if metrics else []
+    parts = []
+    for n in names:
+        m, _ = res.mean_std([x[n] for x in metrics])
+        parts.append(f"{n}={res.fmt(m, 3)}")
+    return " ".join(parts)
+
+
+def generic_table(records: list[dict[str, Any]], suite: Suite, preset: str) -> str:
+    """One row per (setting, algorithm, variant): the table metric as mean +- std over seeds
+    beside the published number, then the other metrics."""
+    table = suite.table
+    metric = table.get("metric")
+    scale = float(table.get("scale", 1.0))
+    unit = str(table.get("unit", ""))
+    digits = int(table.get("digits", 2 if scale == 1.0 else 1))
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["setting"], r["algorithm"], r["variant"]), []).append(r)
+    names: list[str] = []
+    for r in records:
+        for k in r["metrics"]:
+            if k not in names:
+                names.append(k)
+    if metric not in names:
+        metric = names[0] if names else None
+    others = [n for n in names if n != metric]
+    head = ["setting", "algorithm", "variant", "seeds", f"{metric}{f' ({unit})' if unit else ''} measured", "published"]
+    head += others
+    lines = [
+        f"# {suite.name} ({preset} preset)",
+        "",
+        suite.description,
+        "",
+        "Measured: mean +- std over seeds, from this run (see results.json for provenance). "
+        "Published: the thesis' number where it has one; it is not a measurement of this code.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for (setting, algorithm, variant), rs in groups.items():
+        m, s = res.mean_std([r["metrics"].get(metric) for r in rs]) if metric else (math.nan, math.nan)
+        pub = suite.published_value(algorithm, setting, variant)
+        row = [setting, algorithm, variant, str(len(rs)),
+               f"{res.fmt(m * scale, digits)} +- {res.fmt(s * scale, digits)}",
+               res.fmt(pub * scale, digits) if pub is not None else "-"]
+        for n in others:
+            mo, so = res.mean_std([r["metrics"].get(n) for r in rs])
+            row.append(f"{res.fmt(mo, 3)} +- {res.fmt(so, 3)}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_suite(
+    suite: Suite,
+    preset_name: str,
+    out: Path,
+    seeds: tuple[int, ...] | None = None,
+    fresh: bool = False,
+    cache_dir: Path | None = None,
+    log: Callable[[str], None] = _stderr,
+    argv: list[str] | None = None,
+) -> Path:
+    """Run every configuration of ``suite``'s preset; returns the results folder."""
+    preset: Preset = suite.preset(preset_name)
+    module = suite.module
+    configs = suite.configurations(preset, seeds)
+    validate = getattr(module, "validate_configuration", None)
+    if callable(validate):  # bad option values fail before anything runs
+        for cfg in configs:
+            validate(cfg)
+    out_dir = output_dir(Path(out), suite, preset_name)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create output folder {out_dir}: {e.strerror or e}") from None
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    ctx = Context(out_dir=out_dir, cache_dir=cache, log=log)
+    seeds_used = configs[0].seeds
+    fp = res.fingerprint(suite.path.read_text(), preset_name, seeds_used)
+    partial = res.PartialRun(out_dir, preset_name, fp)
+    if fresh:
+        partial.clear()
+        partial.done = {}
+    prov = provenance(argv)
+    t_start = time.perf_counter()
+    n = len(configs)
+    resumed = sum(1 for c in configs if c.label in partial.done)
+    log(f"[{suite.name}/{preset_name}] {n} configurations x {len(seeds_used)} seeds -> {out_dir}"
+        + (f" (resuming: {resumed} already done)" if resumed else ""))
+    for i, cfg in enumerate(configs, 1):
+        if cfg.label in partial.done:
+            log(f"  ({i}/{n}) {cfg.label}: done earlier, skipped")
+            continue
+        log(f"  ({i}/{n}) {cfg.label} ...")
+        t0 = time.perf_counter()
+        try:
+            result = _check_result(cfg, module.run_configuration(cfg, ctx))
+        except ConfigError:
+            raise
+        wall = time.perf_counter() - t0
+        entry = {
+            "metrics": [dict(m) for m in result.metrics],
+            "compile_seconds": float(result.compile_seconds),
+            "run_seconds": float(result.run_seconds),
+            "wall_seconds": wall,
+            "extras": result.extras,
+        }
+        partial.add(cfg.label, entry)
+        log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
+            + _short(result.metrics))
+
+    records: list[dict[str, Any]] = []
+    extras: dict[str, Any] = {}
+    compile_total = run_total = 0.0
+    for cfg in configs:
+        e = partial.done[cfg.label]
+        compile_total += e["compile_seconds"]
+        run_total += e["run_seconds"]
+        if e.get("extras"):
+            extras[cfg.label] = e["extras"]
+        for seed, m in zip(cfg.seeds, e["metrics"]):
+            records.append({
+                "algorithm": cfg.algorithm, "setting": cfg.setting, "variant": cfg.variant,
+                "seed": int(seed), "metrics": m,
+                "compile_seconds": e["compile_seconds"], "run_seconds": e["run_seconds"],
+            })
+    prov.update({
+        "finished": now(),
+        "suite_file": str(suite.path.name),
+        "preset_options": dict(preset.options),
+        "seeds": list(seeds_used),
+        "compile_seconds": compile_total,
+        "run_seconds": run_total,
+        "wall_seconds_this_invocation": time.perf_counter() - t_start,
+        "configurations_resumed": resumed,
+    })
+    doc = {"suite": suite.name, "preset": preset_name, "provenance": prov, "records": records, "extras": extras}
+    writer = getattr(module, "write_artifacts", None)
+    if callable(writer):
+        # write_artifacts(records, out_dir, preset_name, options[, extras])
+        takes_extras = len(inspect.signature(writer).parameters) >= 5
+        args = (records, out_dir, preset_name, dict(preset.options)) + ((extras,) if takes_extras else ())
+        writer(*args)
+    formatter = getattr(module, "format_table", None)
+    table = formatter(records, suite, preset_name) if callable(formatter) else generic_table(records, suite, preset_name)
+    res.atomic_write_text(out_dir / "runs.csv", res.runs_csv(records))
+    res.atomic_write_text(out_dir / "table.md", table)
+    res.atomic_write_text(out_dir / "results.json", res.to_json(doc))
+    partial.clear()
+    log(f"[{suite.name}/{preset_name}] wrote {out_dir}/results.json, runs.csv, table.md "
+        f"(compile {compile_total:.1f}s, run {run_total:.1f}s)")
+    return out_dir

@@ -1,0 +1,147 @@
+"""Result files of one suite run: results.json, runs.csv, table.md, written atomically.
+
+results.json::
+
+    {"suite", "preset", "provenance": {"git_commit", "versions", "device",
+     "compile_seconds", "run_seconds", ...},
+     "records": [{"algorithm", "setting", "variant", "seed", "metrics": {name: number},
+                  "compile_seconds", "run_seconds"}, ...],
+     "extras": {label: ...}}
+
+While a sweep runs, finished configurations are appended to a partial file
+(``.partial-PRESET.json``) so that an interrupted run resumes without redoing them.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+FORMAT_VERSION = 1
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder and os.replace: never half written."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe numbers: NaN/inf become None; NumPy scalars become Python numbers."""
+    if isinstance(x, Mapping):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if hasattr(x, "tolist"):
+        return _clean(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def to_json(obj: Any) -> str:
+    return json.dumps(_clean(obj), indent=1, sort_keys=False) + "\n"
+
+
+def fingerprint(suite_file_text: str, preset: str, seeds: Sequence[int]) -> str:
+    """Identifies what a partial run was computing: resuming is only allowed when it matches."""
+    h = hashlib.sha256()
+    h.update(f"{FORMAT_VERSION}|{preset}|{list(seeds)}|".encode())
+    h.update(suite_file_text.encode())
+    return h.hexdigest()[:16]
+
+
+class PartialRun:
+    """Finished configurations of an interrupted sweep, kept beside the results."""
+
+    def __init__(self, out_dir: Path, preset: str, fp: str):
+        self.path = out_dir / f".partial-{preset}.json"
+        self.fp = fp
+        self.done: dict[str, dict[str, Any]] = {}
+        if self.path.exists():
+            try:
+                data = json.loads(self.path.read_text())
+            except (OSError, json.JSONDecodeError):
+                data = {}
+            if data.get("fingerprint") == fp:
+                self.done = data.get("configurations", {})
+
+    def add(self, label: str, entry: Mapping[str, Any]) -> None:
+        self.done[label] = dict(entry)
+        atomic_write_text(self.path, to_json({"fingerprint": self.fp, "configurations": self.done}))
+
+    def clear(self) -> None:
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def runs_csv(records: Iterable[Mapping[str, Any]]) -> str:
+    records = list(records)
+    metric_names: list[str] = []
+    for r in records:
+        for k in r["metrics"]:
+            if k not in metric_names:
+                metric_names.append(k)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["algorithm", "setting", "variant", "seed", *metric_names, "compile_seconds", "run_seconds"])
+    for r in records:
+        w.writerow([
+            r["algorithm"], r["setting"], r["variant"], r["seed"],
+            *[r["metrics"].get(m, "") for m in metric_names],
+            f"{r['compile_seconds']:.3f}", f"{r['run_seconds']:.3f}",
+        ])
+    return buf.getvalue()
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    vals = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not vals:
+        return float("nan"), float("nan")
+    m = sum(vals) / len(vals)
+    s = math.sqrt(sum((v - m) ** 2 for v in vals) / len(vals)) if len(vals) > 1 else 0.0
+    return m, s
+
+
+def fmt(x: float, digits: int) -> str:
+    if x is None or not math.isfinite(x):
+        return "n/a"
+    if abs(x) >= 1e5:
+        return f"{x:.3g}"
+    return f"{x:.{digits}f}"

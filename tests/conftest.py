@@ -1,0 +1,50 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+TESTS = Path(__file__).resolve().parent
+REPO = TESTS.parent
+sys.path.insert(0, str(TESTS))
+
+
+def fixture_suite_text(module: str = "suite_fixture", seeds: int = 2, steps: int = 10) -> str:
+    return f'''
+name = "fixture"
+description = "runner test suite"
+module = "{module}"
+[table]
+metric = "loss"
+[published.sgd.easy]
+a = 0.5
+[[smoke.checks]]
+algorithm = "sgd"
+setting = "easy"
+variant = "a"
+metric = "loss"
+max = 100.0
+[presets.smoke]
+seeds = {seeds}
+algorithms = ["sgd", "momentum"]
+settings = ["easy", "hard"]
+variants = ["a"]
+[presets.smoke.options]
+steps = {steps}
+'''
+
+
+@pytest.fixture
+def suite_file(tmp_path: Path) -> Path:
+    p = tmp_path / "fixture.toml"
+    p.write_text(fixture_suite_text())
+    return p
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), str(REPO), env.get("PYTHONPATH", "")])
+    env["JAX_PLATFORMS"] = "cpu"
+    env.update(extra)
+    return env

@@ -1,0 +1,158 @@
+"""The benchmark runner: results files, resume, determinism, sharding, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import cli_env, fixture_suite_text
+from jaxplan.runner import results as res
+from jaxplan.runner.bench import run_suite
+from jaxplan.runner.suites import load_suite_file
+from schema import check_results
+
+pytestmark = pytest.mark.xdist_group("runner")
+
+
+def _run(suite_file: Path, out: Path, **kw) -> dict:
+    suite = load_suite_file(suite_file)
+    d = run_suite(suite, "smoke", out, log=lambda m: None, **kw)
+    return json.loads((d / "results.json").read_text())
+
+
+def _cli(*args: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jaxplan", *args], capture_output=True, text=True,
+                          env=cli_env(**env), timeout=300)
+
+
+def test_results_files_have_schema_and_provenance(suite_file, tmp_path):
+    doc = _run(suite_file, tmp_path / "out")
+    check_results(doc, "fixture", "smoke")
+    assert len(doc["records"]) == 4 * 2
+    assert {r["seed"] for r in doc["records"]} == {0, 1}
+    d = tmp_path / "out" / "fixture" / "smoke"
+    rows = list(csv.DictReader((d / "runs.csv").open()))
+    assert len(rows) == 8 and float(rows[0]["loss"]) == pytest.approx(doc["records"][0]["metrics"]["loss"])
+    table = (d / "table.md").read_text()
+    assert "| easy | sgd | a | 2 |" in table and "| 0.50 |" in table  # published beside measured
+    assert doc["extras"]["sgd/easy/a"] == {"steps": 10}
+    assert not list(d.glob(".partial*")) and not list(d.glob("*.tmp"))
+
+
+def test_same_seed_same_numbers_and_seeds_differ(suite_file, tmp_path):
+    a = _run(suite_file, tmp_path / "a")
+    b = _run(suite_file, tmp_path / "b")
+    assert [r["metrics"] for r in a["records"]] == [r["metrics"] for r in b["records"]]
+    by_seed = {r["seed"]: r["metrics"]["loss"] for r in a["records"] if r["algorithm"] == "sgd" and r["setting"] == "easy"}
+    assert by_seed[0] != by_seed[1]
+
+
+def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
+    out = tmp_path / "out"
+    marker = tmp_path / "ran.txt"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_CRASH_AT="momentum/easy/a",
+             JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 130, r.stderr
+    d = out / "fixture" / "smoke"
+    assert not (d / "results.json").exists()  # nothing half written
+    assert marker.read_text().split() == ["sgd/easy/a", "sgd/hard/a"]
+    marker.unlink()
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 0, r.stderr
+    assert marker.read_text().split() == ["momentum/easy/a", "momentum/hard/a"]
+    assert "resuming: 2 already done" in r.stderr
+    resumed = json.loads((d / "results.json").read_text())
+    fresh = _run(suite_file, tmp_path / "fresh")
+    assert [r["metrics"] for r in resumed["records"]] == [r["metrics"] for r in fresh["records"]]
+
+
+def test_changed_suite_does_not_resume_stale_partial(suite_file, tmp_path):
+    out = tmp_path / "out"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_CRASH_AT="sgd/hard/a")
+    assert r.returncode == 130
+    suite_file.write_text(fixture_suite_text(steps=12))
+    marker = tmp_path / "ran.txt"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 0, r.stderr
+    assert len(marker.read_text().split()) == 4
+
+
+def test_sharded_over_four_devices_gives_same_numbers(tmp_path):
+    p = tmp_path / "fixture.toml"
+    p.write_text(fixture_suite_text(seeds=3))  # 3 seeds on 4 devices: exercises the padding
+    one = _run(p, tmp_path / "one")
+    r = _cli("bench", str(p), "--out", str(tmp_path / "four"),
+             XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    assert r.returncode == 0, r.stderr
+    four = json.loads((tmp_path / "four" / "fixture" / "smoke" / "results.json").read_text())
+    assert four["provenance"]["device"]["device_count"] == 4
+    assert one["provenance"]["device"]["device_count"] == 1
+    for a, b in zip(one["records"], four["records"]):
+        assert a["seed"] == b["seed"]
+        for k in a["metrics"]:
+            assert b["metrics"][k] == pytest.approx(a["metrics"][k], rel=1e-5, abs=1e-6)
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
+    target = tmp_path / "f.json"
+    target.write_text("old")
+
+    def boom(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError):
+        res.atomic_write_text(target, "new")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.json"]
+
+
+BAD_SUITES = {
+    "not toml": ("name = [", "is not valid TOML"),
+    "unknown key": ("bogus = 1\n" + fixture_suite_text(), "unknown key 'bogus'"),
+    "unknown algorithm": (fixture_suite_text().replace('["sgd", "momentum"]', '["sgd", "adam"]'),
+                          "unknown 'adam'; allowed: sgd, momentum"),
+    "bad seeds": (fixture_suite_text().replace("seeds = 2", "seeds = -1"), "seeds must be >= 1"),
+    "missing module": (fixture_suite_text(module="no_such_module_xyz"), "cannot import module"),
+    "bad option value": (fixture_suite_text().replace("steps = 10", "steps = -3"), "option steps must be a positive integer"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SUITES))
+def test_bad_suite_files_exit_2_with_one_line(case, tmp_path):
+    text, expected = BAD_SUITES[case]
+    p = tmp_path / "fixture.toml"
+    p.write_text(text)
+    r = _cli("bench", str(p), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    err = r.stderr.strip().splitlines()
+    assert err[-1].startswith("jaxplan: error:") and expected in err[-1], r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "out" / "fixture" / "smoke" / "results.json").exists()
+
+
+@pytest.mark.parametrize("args,expected", [
+    (["bench", "no-such-suite"], "unknown suite 'no-such-suite'; allowed: "),
+    (["bench", "env-speed", "--preset", "huge"], "unknown preset 'huge' for suite env-speed; allowed: smoke, cpu, full"),
+    (["bench", "env-speed", "--seeds", "two"], "--seeds must be a positive integer"),
+    (["bench", "/nonexistent/suite.toml"], "cannot read suite file"),
+    (["frobnicate"], "invalid choice"),
+    ([], "required"),
+])
+def test_cli_bad_input_exit_2(args, expected):
+    r = _cli(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and expected in lines[0], r.stderr
+
+
+def test_cli_list_shows_suites_and_presets():
+    r = _cli("list")
+    assert r.returncode == 0, r.stderr
+    assert "env-speed [default]" in r.stdout and "smoke:" in r.stdout
