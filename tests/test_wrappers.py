@@ -1,0 +1,286 @@
+"""AutoReset, EpisodeStatistics, wrap: resets, statistics, no level generation, copying."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import types
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from envs.core import EnvParams, Environment
+from envs.corridor import COLOURS, Corridor
+from envs.spaces import Box, Discrete
+from envs.testing import check_env
+from envs.wrappers import AutoReset, EpisodeStatistics, Wrapper, wrap
+
+BLUE, RED, WHITE, YELLOW, GREY = range(5)
+assert COLOURS[BLUE] == "blue" and COLOURS[GREY] == "grey"
+
+# ----------------------------------------------------------------------------- a bank env
+
+GENERATOR_CALLS = {"count": 0}
+
+
+def generate_levels(key: jax.Array, num_levels: int) -> tuple[jax.Array, jax.Array]:
+    """An (expensive, in real envs) level generator: episode lengths 1..6 and reward scales.
+
+    The counter counts Python calls, which include every trace of it under jit.
+    """
+    GENERATOR_CALLS["count"] += 1
+    length_key, scale_key = jax.random.split(key)
+    lengths = jax.random.randint(length_key, (num_levels,), 1, 7)
+    scales = jax.random.uniform(scale_key, (num_levels,), minval=0.5, maxval=2.0)
+    return lengths, scales
+
+
+@struct.dataclass
+class BankParams(EnvParams):
+    lengths: jax.Array = None  # (N,) int32 episode lengths of the pre-generated levels
+    scales: jax.Array = None  # (N,) float32 reward scales
+
+
+@struct.dataclass
+class BankState:
+    level: jax.Array
+    time: jax.Array
+
+
+class BankEnv(Environment):
+    """Resets by drawing a level index into a bank held in params (as the maze env does).
+
+    Reward ``scale * (action + 1)`` each step; terminates after the level's length;
+    truncates at ``max_steps`` (4), so levels of length 5 and 6 are truncated.
+    """
+
+    def make_params(self, key: jax.Array, num_levels: int = 16) -> BankParams:
+        lengths, scales = generate_levels(key, num_levels)
+        return BankParams(max_steps=4, lengths=lengths, scales=scales)
+
+    @property
+    def default_params(self) -> BankParams:
+        return self.make_params(jax.random.key(0))
+
+    def reset(self, key, params):
+        level = jax.random.randint(key, (), 0, params.lengths.shape[0])
+        state = BankState(level=level, time=jnp.int32(0))
+        return self._obs(state, params), state
+
+    def step(self, key, state, action, params):
+        time = state.time + 1
+        reward = (params.scales[state.level] * (action + 1)).astype(jnp.float32)
+        terminated = time >= params.lengths[state.level]
+        truncated = (time >= params.max_steps) & ~terminated
+        state = BankState(level=state.level, time=time)
+        return self._obs(state, params), state, reward, terminated, truncated, {"level": state.level}
+
+    def _obs(self, state, params):
+        return jnp.stack([state.level, state.time]).astype(jnp.float32)
+
+    def observation_space(self, params):
+        return Box(low=0.0, high=float(params.lengths.shape[0]), shape=(2,), dtype=jnp.float32)
+
+    def action_space(self, params):
+        return Discrete(3)
+
+
+def scan_rollout(env: Environment, params: Any, key: jax.Array, num_steps: int):
+    """Random actions for ``num_steps`` under jit; returns all step outputs, stacked."""
+
+    def run(key):
+        reset_key, scan_key = jax.random.split(key)
+        obs0, state0 = env.reset(reset_key, params)
+
+        def one_step(state, step_key):
+            action_key, env_key = jax.random.split(step_key)
+            action = env.action_space(params).sample(action_key)
+            obs, state, reward, terminated, truncated, info = env.step(env_key, state, action, params)
+            return state, (action, obs, state, reward, terminated, truncated, info)
+
+        _, outputs = jax.lax.scan(one_step, state0, jax.random.split(scan_key, num_steps))
+        return obs0, state0, outputs
+
+    return jax.device_get(jax.jit(run)(key))
+
+
+# ----------------------------------------------------------------------------- AutoReset
+
+
+def test_auto_reset_starts_fresh_episodes_on_the_corridor() -> None:
+    length = 2
+    env = AutoReset(Corridor(length))
+    params = env.default_params
+    obs0, state0, (_, obs, state, reward, terminated, truncated, info) = scan_rollout(
+        env, params, jax.random.key(3), num_steps=30 * (length + 1)
+    )
+    done = terminated | truncated
+    # Episodes end every L + 1 steps.
+    np.testing.assert_array_equal(np.flatnonzero(done) % (length + 1), length)
+    final = info["final_observation"].argmax(-1)
+    shown = obs.argmax(-1)
+    # At an episode end: the final obs is an end cell, the returned obs a fresh cell 0.
+    assert np.isin(final[done], [YELLOW, GREY]).all()
+    assert np.isin(shown[done], [BLUE, RED]).all()
+    assert (state.position[done] == 0).all() and (state.time[done] == 0).all()
+    # The reward sign agrees with the final colour (yellow = goal reached).
+    np.testing.assert_array_equal(reward[done], np.where(final[done] == YELLOW, 1.0, -1.0))
+    # Elsewhere the final observation is just the observation.
+    np.testing.assert_array_equal(info["final_observation"][~done], obs[~done])
+    # Every reset draws a fresh goal: both sides over 30 episodes (not one saved state).
+    goals = state.goal_up[done]
+    assert goals.any() and not goals.all()
+
+
+def test_stepping_never_generates_levels_and_lazy_agrees() -> None:
+    GENERATOR_CALLS["count"] = 0
+    env = BankEnv()
+    params = env.make_params(jax.random.key(1))
+    assert GENERATOR_CALLS["count"] == 1
+    eager = scan_rollout(AutoReset(env, lazy=False), params, jax.random.key(2), num_steps=200)
+    lazy = scan_rollout(AutoReset(env, lazy=True), params, jax.random.key(2), num_steps=200)
+    done = eager[2][4] | eager[2][5]
+    assert done.sum() > 40  # many auto-resets happened inside the jitted scans
+    # Neither tracing nor running the auto-resetting steps called the generator.
+    assert GENERATOR_CALLS["count"] == 1
+    # The lazy (lax.cond) reset gives exactly the eager (select) results.
+    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(lazy)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_maze_auto_reset_never_generates_levels(monkeypatch) -> None:
+    """The real maze env with a level bank in params: auto-resetting steps generate nothing."""
+    navigation = pytest.importorskip("envs.navigation", reason="envs/navigation.py is not written yet")
+    from envs import datasets, maze
+
+    calls: list[str] = []
+    for module, name in [(maze, "wilson_maze"), (maze, "obstacle_map"), (datasets, "sample_tasks"), (datasets, "make_dataset")]:
+        original = getattr(module, name)
+
+        def counted(*args, _original=original, _name=name, **kwargs):
+            calls.append(_name)
+            return _original(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, counted)
+    # A small hand-made bank (3 open 5x5 rooms, different starts): no generator involved.
+    walls = np.ones((3, 5, 5), bool)
+    walls[:, 1:4, 1:4] = False
+    levels = types.SimpleNamespace(
+        walls=walls, start=np.array([[1, 1], [2, 1], [3, 2]]), target=np.array([[3, 3], [1, 3], [1, 1]])
+    )
+    env = navigation.NavigationEnv("fully-observable")
+    params = env.make_params(levels)
+    outputs = scan_rollout(AutoReset(env), params, jax.random.key(0), num_steps=200)
+    done = outputs[2][4] | outputs[2][5]
+    assert done.sum() >= 10  # random moves end episodes often (illegal moves, loops)
+    assert set(np.unique(outputs[2][2].level[done])) == {0, 1, 2}  # resets draw from the bank
+    assert calls == []
+
+
+def test_auto_reset_resets_are_fresh_levels() -> None:
+    env = AutoReset(BankEnv())
+    params = env.default_params
+    _, _, (_, _, state, _, terminated, truncated, _) = scan_rollout(env, params, jax.random.key(9), 300)
+    done = terminated | truncated
+    assert (state.time[done] == 0).all()
+    assert len(np.unique(state.level[done])) > 8  # of 16 levels
+
+
+# ----------------------------------------------------------------------------- EpisodeStatistics
+
+
+def python_episode_statistics(rewards: np.ndarray, done: np.ndarray):
+    """Returns and lengths of finished episodes, and the held values after every step."""
+    returns, lengths, held = [], [], []
+    running_return, running_length, last = 0.0, 0, (0.0, 0)
+    for reward, finished in zip(rewards.tolist(), done.tolist()):
+        running_return += reward
+        running_length += 1
+        if finished:
+            returns.append(running_return)
+            lengths.append(running_length)
+            last = (running_return, running_length)
+            running_return, running_length = 0.0, 0
+        held.append(last)
+    return returns, lengths, held
+
+
+def test_episode_statistics_match_a_python_loop() -> None:
+    env = wrap(BankEnv())
+    params = env.default_params
+    _, _, (_, _, _, reward, terminated, truncated, info) = scan_rollout(env, params, jax.random.key(4), 150)
+    done = terminated | truncated
+    assert terminated.any() and truncated.any()
+    returns, lengths, held = python_episode_statistics(reward.astype(np.float64), done)
+    np.testing.assert_array_equal(info["returned_episode"], done)
+    np.testing.assert_allclose(info["episode_return"][done], returns, rtol=1e-5)
+    np.testing.assert_array_equal(info["episode_length"][done], lengths)
+    np.testing.assert_allclose(info["episode_return"], [r for r, _ in held], rtol=1e-5)
+    np.testing.assert_array_equal(info["episode_length"], [n for _, n in held])
+    # Truncated levels (length 5, 6) stop at max_steps = 4; none is longer.
+    assert max(lengths) == 4
+    # The inner infos pass through.
+    assert "level" in info and "final_observation" in info
+
+
+def test_episode_statistics_on_the_corridor() -> None:
+    length = 3
+    env = wrap(Corridor(length))
+    _, _, (_, _, _, reward, _, _, info) = scan_rollout(env, env.default_params, jax.random.key(0), 40)
+    returned = info["returned_episode"]
+    assert returned.sum() == 40 // (length + 1)
+    assert (info["episode_length"][returned] == length + 1).all()
+    assert np.isin(info["episode_return"][returned], [-1.0, 1.0]).all()
+    np.testing.assert_array_equal(info["episode_return"][returned], reward[returned])
+
+
+# ----------------------------------------------------------------------------- copying, proxying
+
+
+def test_wrap_stacks_statistics_outside_auto_reset() -> None:
+    env = wrap(Corridor(3))
+    assert isinstance(env, EpisodeStatistics) and isinstance(env.env, AutoReset)
+    assert isinstance(env.unwrapped, Corridor)
+    assert isinstance(wrap(Corridor(3), episode_statistics=False), AutoReset)
+    assert isinstance(wrap(Corridor(3), auto_reset=False).env, Corridor)
+    assert wrap(Corridor(3), lazy_reset=True).env.lazy
+
+
+@pytest.fixture(scope="module")
+def corridor_reference():
+    env = wrap(Corridor(4))
+    return env, scan_rollout(env, env.default_params, jax.random.key(8), 12)
+
+
+@pytest.mark.parametrize("clone", [copy.deepcopy, lambda e: pickle.loads(pickle.dumps(e))], ids=["deepcopy", "pickle"])
+def test_wrapped_envs_copy_and_pickle(clone, corridor_reference) -> None:
+    env, expected = corridor_reference
+    twin = clone(env)
+    assert type(twin) is type(env) and type(twin.env) is AutoReset and twin is not env
+    assert twin.length == 4 and twin.unwrapped.max_steps == 5
+    got = scan_rollout(twin, twin.default_params, jax.random.key(8), 12)
+    for x, y in zip(jax.tree.leaves(expected), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_proxy_is_safe_before_init_and_for_dunders() -> None:
+    env = AutoReset(Corridor(2))
+    assert env.length == 2  # falls through to the corridor
+    assert env.name == "Corridor"
+    with pytest.raises(AttributeError):
+        env.no_such_attribute
+    blank = Wrapper.__new__(Wrapper)  # what unpickling sees before __setstate__
+    assert not hasattr(blank, "anything")
+    assert not hasattr(blank, "__setstate_custom__")
+    with pytest.raises(AttributeError):
+        blank.env
+
+
+def test_shared_env_check_on_wrapped_envs() -> None:
+    env = wrap(BankEnv())
+    report = check_env(env, env.default_params, num_steps=12, batch=2)
+    assert report.episodes_ended > 0
