@@ -1,0 +1,395 @@
+"""Grid navigation (the thesis' 2D maze task, planners.md "Grid task"), three modes.
+
+- ``"fully-observable"``: 9 actions (``envs.grid.MOVES``, done = 8, corner rule); the map
+  has channels [wall, target one-hot].
+- ``"partially-observable"``: the same moves; the map has channels [seen wall, seen free,
+  target if seen], where "seen" accumulates (logical or) the cells visible from every pose
+  so far within a (2R+1)^2 window (R = 2) with line-of-sight occlusion
+  (``envs.visibility``). The target bit stays on once the target cell was seen.
+- ``"embodied"``: pose (o, r, c), 5 actions (forward, backward, turn right, turn left,
+  done; ``envs.grid.EMBODIED_*``), the partially observable map.
+
+Observation: ``{"map": float32 (H, W, C), "pose": int32 (2,) = (r, c) or (3,) = (o, r, c)}``.
+
+Episode end (planners.md): ``terminated`` on done (success, reward +1, iff the agent's
+cell is the target; orientation is ignored), on an illegal move (into a wall, off the map,
+across a blocked corner; the agent does not move), on a disabled action (backward while
+``backward_enabled`` is False, as in the reference; the agent does not move), and on a
+loop; ``truncated`` when ``max_steps`` steps have been taken without termination. Reward 0
+otherwise. Out-of-range action indices count as illegal moves.
+
+Loop: the agent arrives at a pose it has occupied before without any new cell having been
+seen since that visit; the observation (map, pose) is then identical to the one at that
+visit, so a deterministic policy of the observation would cycle forever. Fully observable:
+any revisit. State: one bit per pose, the set of poses visited since a new cell was last
+seen (cleared, except the current pose, whenever the view grows), O(8 H W) bits.
+
+``info["failure"]`` codes (``FAILURE_*``): 0 none (running or success), 1 done away from
+the target, 2 illegal move, 3 disabled action, 4 loop, 5 time limit (truncated).
+
+Levels come from a bank in the params (walls, start, target per level); reset draws one
+uniformly with its key: a gather, no maze generation inside reset or step.
+
+Speed: the wall map is also kept bit-packed (one uint32 per padded row, so W + 2R <= 32,
+``envs.visibility.pack_rows``), and so is the seen map in the state; a move reads two row
+words, the view five, and everything else is elementwise on a few words per env.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs import grid, render as render_lib
+from envs.core import EnvParams, Environment
+from envs.spaces import Box, Dict, Discrete
+from envs.visibility import DEFAULT_RADIUS, ROW_BITS, pack_rows, window_visibility_rows
+from jaxplan.errors import ConfigError
+
+FULLY_OBSERVABLE = "fully-observable"
+PARTIALLY_OBSERVABLE = "partially-observable"
+EMBODIED = "embodied"
+MODES = (FULLY_OBSERVABLE, PARTIALLY_OBSERVABLE, EMBODIED)
+
+FAILURE_NONE = 0
+FAILURE_FALSE_DONE = 1
+FAILURE_ILLEGAL_MOVE = 2
+FAILURE_DISABLED_ACTION = 3
+FAILURE_LOOP = 4
+FAILURE_TIME_LIMIT = 5
+FAILURE_NAMES = ("none", "false_done", "illegal_move", "disabled_action", "loop", "time_limit")
+
+DEFAULT_MAX_STEPS = {FULLY_OBSERVABLE: 200, PARTIALLY_OBSERVABLE: 500, EMBODIED: 500}
+
+
+def _mix32(x: jax.Array) -> jax.Array:
+    """A 32-bit integer finaliser (xor-shift-multiply, "lowbias32"): a bijection of uint32
+    whose output bits each depend on all input bits."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def draw_index(key: jax.Array, n: int) -> jax.Array:
+    """An index in [0, n) from a PRNG key, by hashing the key's bits (int32 scalar).
+
+    The key's data (already the output of JAX's generator when it comes from ``split`` or
+    ``fold_in``) is folded through ``_mix32`` and reduced modulo n (bias <= n / 2**32).
+    This costs a few integer ops instead of a threefry evaluation (``randint``'s two
+    threefry draws took about 40% of an auto-reset step of the fully observable env).
+    Keys made by ``jax.random.key(i)`` for consecutive seeds still give well-mixed indices.
+    """
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    words = jnp.asarray(data).astype(jnp.uint32).reshape(-1)
+    h = jnp.uint32(0x9E3779B9)
+    for i in range(words.shape[0]):
+        h = _mix32(h ^ words[i])
+    return (h % jnp.uint32(n)).astype(jnp.int32)
+
+
+def _bit(word: jax.Array, index: jax.Array) -> jax.Array:
+    """Bit ``index`` of a uint32 word, as bool."""
+    return (jnp.right_shift(word, jnp.asarray(index).astype(jnp.uint32)) & jnp.uint32(1)) != 0
+
+
+@struct.dataclass(kw_only=True)
+class NavigationParams(EnvParams):
+    """A level bank and the episode rules (build it with ``NavigationEnv.make_params``).
+
+    walls (N, H, W) bool (True = wall); start (N, 2) = (r, c), or (N, 3) = (o, r, c) in
+    embodied mode; target (N, 2); wall_rows (N, H + 2R) uint32, the same walls padded by R
+    wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these, so
+    change levels through ``make_params``, not ``replace(walls=...)``). Static: ``max_steps``
+    (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``.
+    """
+
+    walls: jax.Array
+    start: jax.Array
+    target: jax.Array
+    wall_rows: jax.Array
+    view_radius: int = struct.field(pytree_node=False, default=DEFAULT_RADIUS)
+    backward_enabled: bool = struct.field(pytree_node=False, default=False)
+    loop_detection: bool = struct.field(pytree_node=False, default=True)
+
+    @property
+    def num_levels(self) -> int:
+        return int(self.walls.shape[0])
+
+
+@struct.dataclass
+class NavigationState:
+    """level: bank index; pose: (r, c) or (o, r, c); time: steps taken; visited: uint32
+    words, bit o*H*W + r*W + c set for the poses visited since the view last grew; seen:
+    (H + 2R,) uint32 bit-packed seen map (bit c + R of word r + R), None if fully observable."""
+
+    level: jax.Array
+    pose: jax.Array
+    time: jax.Array
+    visited: jax.Array
+    seen: Optional[jax.Array] = None
+
+
+class NavigationEnv(Environment[NavigationState, NavigationParams]):
+    """Grid navigation in one of ``MODES`` (module docstring)."""
+
+    def __init__(self, mode: str, render_scale: int = 16, default_num_levels: int = 1024):
+        if mode not in MODES:
+            raise ConfigError(f"unknown navigation mode {mode!r}; allowed: {', '.join(MODES)}")
+        self.mode = mode
+        self.render_scale = int(render_scale)
+        self.default_num_levels = int(default_num_levels)
+        self.name = f"Navigation-{mode}"
+
+    def __repr__(self) -> str:
+        return f"NavigationEnv({self.mode!r})"
+
+    # ----------------------------------------------------------------- configuration
+    @property
+    def embodied(self) -> bool:
+        return self.mode == EMBODIED
+
+    @property
+    def partial(self) -> bool:
+        return self.mode != FULLY_OBSERVABLE
+
+    @property
+    def num_actions(self) -> int:
+        return grid.NUM_EMBODIED_ACTIONS if self.embodied else grid.NUM_ACTIONS
+
+    @property
+    def num_channels(self) -> int:
+        return 3 if self.partial else 2
+
+    def make_params(
+        self,
+        tasks: Any,
+        max_steps: Optional[int] = None,
+        backward_enabled: bool = False,
+        loop_detection: bool = True,
+        view_radius: int = DEFAULT_RADIUS,
+    ) -> NavigationParams:
+        """Params from any struct with fields walls (N,H,W), start (N,2|3), target (N,2)
+        (e.g. ``envs.datasets.sample_tasks``); one level (H,W), (2|3,), (2,) is also taken."""
+        walls = jnp.asarray(tasks.walls, bool)
+        start = jnp.asarray(tasks.start, jnp.int32)
+        target = jnp.asarray(tasks.target, jnp.int32)
+        if walls.ndim == 2:
+            walls, start, target = walls[None], start[None], target[None]
+        n = walls.shape[0]
+        pose_size = 3 if self.embodied else 2
+        if walls.ndim != 3 or start.shape != (n, pose_size) or target.shape != (n, 2):
+            raise ValueError(
+                f"{self.mode} levels need walls (N,H,W), start (N,{pose_size}), target (N,2); got "
+                f"{walls.shape}, {start.shape}, {target.shape}"
+            )
+        if view_radius < 1:
+            raise ValueError(f"view_radius must be >= 1, got {view_radius}")
+        return NavigationParams(
+            walls=walls,
+            start=start,
+            target=target,
+            wall_rows=pack_rows(walls, view_radius),
+            max_steps=int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps),
+            view_radius=int(view_radius),
+            backward_enabled=bool(backward_enabled),
+            loop_detection=bool(loop_detection),
+        )
+
+    @property
+    def default_params(self) -> NavigationParams:
+        """A bank of ``default_num_levels`` 15x15 perfect mazes (7x7 cells), expert paths of
+        at least 15 moves (``envs.datasets.sample_tasks``, key 0), built once per process."""
+        return _default_params(self.mode, self.default_num_levels)
+
+    def observation_space(self, params: NavigationParams) -> Dict:
+        _, H, W = params.walls.shape
+        if self.embodied:
+            high = np.array([grid.NUM_ORIENTATIONS - 1, H - 1, W - 1], np.int32)
+        else:
+            high = np.array([H - 1, W - 1], np.int32)
+        pose = Box(low=np.zeros_like(high), high=high, shape=high.shape, dtype=jnp.int32)
+        return Dict({"map": Box(low=0.0, high=1.0, shape=(H, W, self.num_channels), dtype=jnp.float32), "pose": pose})
+
+    def action_space(self, params: NavigationParams) -> Discrete:
+        return Discrete(self.num_actions)
+
+    # ----------------------------------------------------------------- dynamics
+    def _num_words(self, H: int, W: int) -> int:
+        poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * H * W
+        return -(-poses // ROW_BITS)
+
+    def _pose_index(self, pose: jax.Array, H: int, W: int) -> jax.Array:
+        """Bit index o*H*W + r*W + c of a pose in the visited set (o = 0 in the 2D modes)."""
+        index = pose[-2] * W + pose[-1]
+        return index + pose[0] * (H * W) if self.embodied else index
+
+    def _pose_bits(self, pose: jax.Array, H: int, W: int) -> jax.Array:
+        """The visited bit set {pose}, uint32 words, built elementwise (no scatter)."""
+        index = self._pose_index(pose, H, W)
+        mask = jnp.left_shift(jnp.uint32(1), (index % ROW_BITS).astype(jnp.uint32))
+        words = jnp.arange(self._num_words(H, W), dtype=index.dtype)
+        return jnp.where(words == index // ROW_BITS, mask, jnp.uint32(0))
+
+    @staticmethod
+    def _is_legal(params: NavigationParams, level: jax.Array, pos: jax.Array, delta: jax.Array) -> jax.Array:
+        """``envs.grid.is_legal`` for the move ``delta`` from ``pos``, from two packed row words:
+        the destination is free and, for a diagonal, one of the two orthogonal neighbours it
+        cuts past, (r + dr, c) or (r, c + dc), is free. Padding makes off-map cells walls."""
+        R = params.view_radius
+        row_here = params.wall_rows[level, pos[0] + R]
+        row_next = params.wall_rows[level, pos[0] + delta[0] + R]
+        col, col_next = pos[1] + R, pos[1] + delta[1] + R
+        dest_ok = ~_bit(row_here, col) & ~_bit(row_next, col_next)
+        corner_ok = ~_bit(row_next, col) | ~_bit(row_here, col_next)
+        diagonal = (delta[0] != 0) & (delta[1] != 0)
+        return dest_ok & (~diagonal | corner_ok)
+
+    @staticmethod
+    def _look(params: NavigationParams, level: jax.Array, seen: jax.Array, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Or the cells visible from ``pos`` into the packed seen rows; also say if any is new.
+
+        The window's rows are padded rows r .. r + 2R, its columns bits c .. c + 2R."""
+        R = params.view_radius
+        size = 2 * R + 1
+        window_mask = jnp.uint32((1 << size) - 1)
+        col = pos[1].astype(jnp.uint32)
+        walls = jnp.stack([(params.wall_rows[level, pos[0] + i] >> col) & window_mask for i in range(size)])
+        visible = window_visibility_rows(walls, R) << col  # (S,) in padded columns
+        # Scatter the S visible rows into the (H + 2R) seen rows elementwise (no scatter op).
+        offset = jnp.arange(seen.shape[0]) - pos[0]
+        add = jnp.zeros_like(seen)
+        for i in range(size):
+            add = add | jnp.where(offset == i, visible[i], jnp.uint32(0))
+        grew = jnp.any((add & ~seen) != 0)
+        # Pick the new rows with a gather: it materialises them once, where a select would let
+        # XLA recompute the visibility inside every consumer (each observation cell).
+        return jnp.stack([seen, seen | add])[grew.astype(jnp.int32)], grew
+
+    @staticmethod
+    def _unpack(rows: jax.Array, R: int, H: int, W: int) -> jax.Array:
+        """(H, W) bool map of padded packed rows (the inverse of ``pack_rows``, cropped)."""
+        return _bit(rows[R : R + H, None], jnp.arange(R, R + W, dtype=jnp.uint32)[None, :])
+
+    def _observation(self, state: NavigationState, params: NavigationParams) -> dict[str, jax.Array]:
+        walls = params.walls[state.level]
+        target = params.target[state.level]
+        H, W = walls.shape
+        is_target = (jnp.arange(H)[:, None] == target[0]) & (jnp.arange(W)[None, :] == target[1])
+        if self.partial:
+            seen = self._unpack(state.seen, params.view_radius, H, W)
+            channels = (seen & walls, seen & ~walls, seen & is_target)
+        else:
+            channels = (walls, is_target)
+        return {"map": jnp.stack(channels, axis=-1).astype(jnp.float32), "pose": state.pose}
+
+    def reset(self, key: jax.Array, params: NavigationParams) -> tuple[dict[str, jax.Array], NavigationState]:
+        """Draw a level uniformly from the bank (``draw_index``); the agent at its start pose."""
+        _, H, W = params.walls.shape
+        level = draw_index(key, params.walls.shape[0])
+        pose = params.start[level].astype(jnp.int32)
+        seen = None
+        if self.partial:
+            empty = jnp.zeros((H + 2 * params.view_radius,), jnp.uint32)
+            seen, _ = self._look(params, level, empty, pose[-2:])
+        visited = self._pose_bits(pose, H, W)
+        state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, seen=seen)
+        return self._observation(state, params), state
+
+    def step(
+        self, key: jax.Array, state: NavigationState, action: jax.Array, params: NavigationParams
+    ) -> tuple[dict[str, jax.Array], NavigationState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """One transition (module docstring for the rules). ``key`` is unused (deterministic)."""
+        del key
+        action = jnp.asarray(action, jnp.int32)
+        _, H, W = params.walls.shape
+        pos = state.pose[-2:]
+        in_range = (action >= 0) & (action < self.num_actions)
+
+        if self.embodied:
+            orientation = state.pose[0]
+            is_done = action == grid.EMBODIED_DONE
+            backward = action == grid.EMBODIED_BACKWARD
+            translating = (action == grid.EMBODIED_FORWARD) | backward
+            disabled = jnp.zeros((), bool) if params.backward_enabled else backward
+            delta = grid.embodied_translation(orientation, action)
+            illegal = ~disabled & ((translating & ~self._is_legal(params, state.level, pos, delta)) | ~in_range)
+        else:
+            is_done = action == grid.DONE
+            disabled = jnp.zeros((), bool)
+            delta = jnp.asarray(grid.MOVES)[jnp.clip(action, 0, grid.NUM_ACTIONS - 1)]
+            illegal = (~is_done & ~self._is_legal(params, state.level, pos, delta)) | ~in_range
+
+        acts = ~is_done & ~illegal & ~disabled  # the pose changes (a move or a turn)
+        new_pos = jnp.where(acts, pos + delta, pos)
+        if self.embodied:
+            new_orientation = jnp.where(acts, grid.embodied_rotation(orientation, action), orientation)
+            new_pose = jnp.concatenate([new_orientation[None], new_pos])
+        else:
+            new_pose = new_pos
+
+        # Materialise the new pose (a gather is a fusion root): otherwise XLA re-derives the
+        # whole transition in every fusion over the visited words (once per word).
+        new_pose = jnp.stack([state.pose, new_pose])[acts.astype(jnp.int32)]
+        seen, visited = state.seen, state.visited
+        pose_bits = self._pose_bits(new_pose, H, W)
+        index = self._pose_index(new_pose, H, W)
+        revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
+        if self.partial:
+            seen, grew = self._look(params, state.level, seen, new_pos)
+            revisit = revisit & ~grew
+            visited = jnp.where(grew, jnp.zeros_like(visited), visited)
+        visited = visited | pose_bits
+        loop = (acts & revisit) if params.loop_detection else jnp.zeros((), bool)
+
+        success = is_done & jnp.all(pos == params.target[state.level])
+        terminated = is_done | illegal | disabled | loop
+        time = state.time + 1
+        truncated = (time >= params.max_steps) & ~terminated
+        failure = jnp.select(
+            [success, is_done, disabled, illegal, loop, truncated],
+            [FAILURE_NONE, FAILURE_FALSE_DONE, FAILURE_DISABLED_ACTION, FAILURE_ILLEGAL_MOVE, FAILURE_LOOP, FAILURE_TIME_LIMIT],
+            FAILURE_NONE,
+        ).astype(jnp.int32)
+
+        new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, seen=seen)
+        info = {"success": success, "failure": failure}
+        return self._observation(new_state, params), new_state, success.astype(jnp.float32), terminated, truncated, info
+
+    # ----------------------------------------------------------------- rendering
+    def seen_map(self, state: NavigationState, params: NavigationParams) -> np.ndarray:
+        """(H, W) bool seen cells of one unbatched state (all True when fully observable)."""
+        _, H, W = params.walls.shape
+        if not self.partial:
+            return np.ones((H, W), bool)
+        rows = np.asarray(state.seen, np.uint64)[params.view_radius : params.view_radius + H]
+        cols = np.arange(params.view_radius, params.view_radius + W, dtype=np.uint64)
+        return ((rows[:, None] >> cols[None, :]) & np.uint64(1)).astype(bool)
+
+    def render(self, state: NavigationState, params: NavigationParams) -> np.ndarray:
+        """RGB uint8 (H*s, W*s, 3), s = ``render_scale``, of one unbatched state (NumPy):
+        walls, free cells, unseen cells shaded (partial modes), target, agent (embodied: an
+        arrow along its orientation)."""
+        level = int(np.asarray(state.level))
+        walls = np.asarray(params.walls[level], bool)
+        target = tuple(int(v) for v in np.asarray(params.target[level]))
+        pose = np.asarray(state.pose)
+        seen = self.seen_map(state, params) if self.partial else None
+        direction = tuple(int(v) for v in grid.MOVES[int(pose[0]) % grid.NUM_ORIENTATIONS]) if self.embodied else None
+        return render_lib.render_grid(walls, target, (int(pose[-2]), int(pose[-1])), self.render_scale, seen=seen, direction=direction)
+
+
+@functools.lru_cache(maxsize=8)
+def _default_params(mode: str, num_levels: int) -> NavigationParams:
+    from envs import datasets  # written separately; imported lazily so this module stands alone
+
+    tasks = datasets.sample_tasks(
+        jax.random.key(0), num_levels, height_cells=7, width_cells=7, min_moves=15, embodied=(mode == EMBODIED)
+    )
+    return NavigationEnv(mode).make_params(tasks)
