@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from envs.spaces import Discrete
 from jaxplan.errors import ConfigError
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 
@@ -39,6 +40,11 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int):
     """train(key) -> totals of a random-policy rollout of ``batch`` envs for ``steps`` steps."""
     space = env.action_space(params)
 
+    def sample_actions(key: jax.Array) -> jax.Array:
+        if isinstance(space, Discrete):  # one draw for the whole batch
+            return jax.random.randint(key, (batch,), 0, space.n, dtype=space.dtype)
+        return jax.vmap(space.sample)(jax.random.split(key, batch))
+
     def rollout(key: jax.Array) -> dict[str, jax.Array]:
         k_reset, k_run = jax.random.split(key)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch), params)
@@ -46,7 +52,7 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int):
         def body(carry, _):
             state, key = carry
             key, k_act, k_step = jax.random.split(key, 3)
-            actions = jax.vmap(space.sample)(jax.random.split(k_act, batch))
+            actions = sample_actions(k_act)
             _, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_step, batch), state, actions, params
             )
