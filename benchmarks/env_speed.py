@@ -88,3 +88,29 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         for i in range(n_seeds)
     ]
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds)
+
+
+def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) -> str:
+    """Rows: environments; columns: batch sizes; cells: million steps/s (compile seconds)."""
+    batches = sorted({batch_size(r["variant"]) for r in records})
+    settings = list(dict.fromkeys(r["setting"] for r in records))
+    cell = {(r["setting"], batch_size(r["variant"])): r for r in records}
+    lines = [
+        f"# env-speed ({preset_name} preset)",
+        "",
+        suite.description,
+        "",
+        "Million environment steps per second (compile seconds in brackets), one run of the",
+        "CLI on the device in results.json; run time is the median of the preset's repeats.",
+        "",
+        "| environment | " + " | ".join(f"batch {b}" for b in batches) + " |",
+        "|---|" + "---|" * len(batches),
+    ]
+    for s in settings:
+        cells = []
+        for b in batches:
+            r = cell.get((s, b))
+            cells.append("-" if r is None else
+                         f"{r['metrics']['steps_per_second'] / 1e6:.2f} ({r['compile_seconds']:.1f})")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

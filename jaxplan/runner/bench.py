@@ -88,8 +88,9 @@ def generic_table(records: list[dict[str, Any]], suite: Suite, preset: str) -> s
     if metric not in names:
         metric = names[0] if names else None
     others = [n for n in names if n != metric]
-    head = ["setting", "algorithm", "variant", "seeds", f"{metric}{f' ({unit})' if unit else ''} measured", "published"]
-    head += others
+    show_published = bool(suite.published)
+    head = ["setting", "algorithm", "variant", "seeds", f"{metric}{f' ({unit})' if unit else ''} measured"]
+    head += (["published"] if show_published else []) + others
     lines = [
         f"# {suite.name} ({preset} preset)",
         "",
@@ -104,12 +105,14 @@ def generic_table(records: list[dict[str, Any]], suite: Suite, preset: str) -> s
     for (setting, algorithm, variant), rs in groups.items():
         m, s = res.mean_std([r["metrics"].get(metric) for r in rs]) if metric else (math.nan, math.nan)
         pub = suite.published_value(algorithm, setting, variant)
+        spread = len(rs) > 1  # a std over one seed says nothing
         row = [setting, algorithm, variant, str(len(rs)),
-               f"{res.fmt(m * scale, digits)} +- {res.fmt(s * scale, digits)}",
-               res.fmt(pub * scale, digits) if pub is not None else "-"]
+               res.fmt(m * scale, digits) + (f" +- {res.fmt(s * scale, digits)}" if spread else "")]
+        if show_published:
+            row.append(res.fmt(pub * scale, digits) if pub is not None else "-")
         for n in others:
             mo, so = res.mean_std([r["metrics"].get(n) for r in rs])
-            row.append(f"{res.fmt(mo, 3)} +- {res.fmt(so, 3)}")
+            row.append(res.fmt(mo, 3) + (f" +- {res.fmt(so, 3)}" if spread else ""))
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -65,6 +65,8 @@ def device() -> dict[str, Any]:
         "process_count": jax.process_count(),
         "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
+        # Speed numbers depend on what else the machine was doing: 1-minute load average.
+        "load_average_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
 
 
