@@ -1,0 +1,626 @@
+"""Batch-last value-iteration engine behind ``jaxplan.kernels.grid`` (internal).
+
+Canonical layout (the batch is the last, vector-lane axis; 2D problems have O = O' = 1):
+
+    V          (O, H, W, B)          value map
+    motion     (A, O, O', D, Bm)     P(o', d | a, o), D = kh * kw offsets, Bm in {1, B}
+    available  broadcastable to (A, O, H, W, B), or None (= 1)
+    reward     broadcastable to (A, O, H, W, B)
+    gamma      (Bg,), Bg in {1, B}
+    legal      bool, broadcastable to (A, O, H, W, B), or None (all legal)
+
+One backup (``Spec.kind == "dense"``: learned kernels; ``"moves"``: fixed one-hot moves)::
+
+    N_a(o, s) = sum_{o', d} P(o', d | a, o) V(o', s + d)        (zero outside the map)
+              = V(o'(a, o), s + d(a, o))                          (moves kind)
+    N_a       = 0 for the terminal action / for moves without a successor
+    Q(a, o, s) = R + gamma * A * N_a            where legal, else -inf
+    V'(o, s)   = max_a Q(a, o, s)
+
+Forward: one fused loop per backup (chains of multiply-adds over shifted slices of the
+padded V, then a chain of maxima over actions). Backward (``jax.custom_vjp`` over the
+whole K-loop): the gradient of the max is the one-hot of the *first* maximising action
+(lowest index); per backup, with dQ = onehot * dV' (dense dQ for the returned last Q):
+
+    dR += dQ,   dA += gamma * dQ * N,   dgamma += sum A * dQ * N,
+    gN = gamma * A * dQ,
+    dV(o', s') = sum_{a, o, d} P(o', d | a, o) gN(a, o, s' - d),
+    dP(o', d | a, o) += sum_s gN(a, o, s) V(o', s + d).
+
+The shifted slices are recomputed in the backward pass, never stored; the K value maps are
+stored (memory="store") or re-derived segment by segment from about sqrt(K) checkpoints
+(memory="recompute"). The argmax of every backup is recomputed from those V in one
+batched pass before the reverse loop, which then reads it.
+
+Why the backward pass is arranged as it is (XLA:CPU fuses every elementwise producer into
+each of its consumers, recomputing it, and has no way to force a value into memory): every
+expensive quantity in the reverse loop is computed from loop inputs only -- the carried
+dV', the stored V (padded once per iteration), the stored argmax -- and dV is formed "pull"-style, reading the
+chosen action's kernel weight through a chain of selects, rather than from an array of
+per-action cotangents that would have to be recomputed in each consumer. The
+motion-kernel cotangent of a backup is computed one iteration later from its carried
+per-action cotangent (``pending``) for the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+MEMORY_STRATEGIES = ("store", "recompute")
+
+
+class Params(NamedTuple):
+    """Canonical (batch-last) parameters of one batched value-iteration problem."""
+
+    motion: Optional[jax.Array]
+    available: Optional[jax.Array]
+    reward: jax.Array
+    gamma: jax.Array
+    legal: Optional[jax.Array]
+
+
+@dataclass(frozen=True)
+class Spec:
+    """Static description of a problem (hashable)."""
+
+    kind: str  # "dense" | "moves"
+    num_actions: int
+    orientations: int  # O (rows of V and of each Q_a)
+    sources: int  # O' (rows of V read by N)
+    height: int
+    width: int
+    batch: int
+    kernel: tuple[int, int]  # (kh, kw); for moves: (2 * max|dr| + 1, 2 * max|dc| + 1)
+    terminal: Optional[int] = None  # dense kind: action without successor
+    moves: Optional[tuple] = None  # moves kind: moves[a][o] = (o', dr, dc) or None
+    per_sample_grads: bool = False  # cotangents keep the batch axis (vmap rules need them)
+
+    @property
+    def pad(self) -> tuple[int, int]:
+        return self.kernel[0] // 2, self.kernel[1] // 2
+
+    @property
+    def value_shape(self) -> tuple[int, int, int, int]:
+        return (self.orientations, self.height, self.width, self.batch)
+
+    @property
+    def map_shape(self) -> tuple[int, ...]:
+        return (self.num_actions,) + self.value_shape
+
+    def has_successor(self, a: int) -> bool:
+        if self.kind == "dense":
+            return a != self.terminal
+        return any(e is not None for e in self.moves[a])
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _pad_hw(x: jax.Array, ph: int, pw: int, value=0) -> jax.Array:
+    """Pad the (H, W) axes of (..., H, W, B) with ``value``."""
+    config = [(0, 0, 0)] * (x.ndim - 3) + [(ph, ph, 0), (pw, pw, 0), (0, 0, 0)]
+    return lax.pad(x, jnp.asarray(value, x.dtype), config)
+
+
+def pad_value(V: jax.Array, spec: Spec) -> jax.Array:
+    """V (..., O, H, W, B) zero-padded by the kernel radius (outside the map V = 0)."""
+    return _pad_hw(V, *spec.pad)
+
+
+def _windows(xp: jax.Array, spec: Spec) -> list[jax.Array]:
+    """Shifted views of a padded x: window_d(s) = x(s + d), d = (i - ph, j - pw)."""
+    kh, kw = spec.kernel
+    H, W = spec.height, spec.width
+    return [xp[..., i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)]
+
+
+def _neighbours(xp: jax.Array, prm: Params, spec: Spec) -> list[Optional[jax.Array]]:
+    """[N_a for a in actions] from a padded V (each (..., O, H, W, B); None = no successor)."""
+    H, W = spec.height, spec.width
+    out: list[Optional[jax.Array]] = []
+    if spec.kind == "dense":
+        win = _windows(xp, spec)
+        m = prm.motion
+        for a in range(spec.num_actions):
+            if not spec.has_successor(a):
+                out.append(None)
+                continue
+            n = None
+            for p in range(spec.sources):
+                for d, w in enumerate(win):
+                    t = m[a, :, p, d, None, None, :] * w[..., p : p + 1, :, :, :]
+                    n = t if n is None else n + t
+            out.append(n)
+        return out
+    ph, pw = spec.pad
+    zero_row = None
+    for a in range(spec.num_actions):
+        if not spec.has_successor(a):
+            out.append(None)
+            continue
+        rows = []
+        for entry in spec.moves[a]:
+            if entry is None:
+                if zero_row is None:
+                    zero_row = jnp.zeros(xp.shape[:-4] + (1, H, W, spec.batch), xp.dtype)
+                rows.append(zero_row)
+            else:
+                o2, dr, dc = entry
+                rows.append(xp[..., o2 : o2 + 1, ph + dr : ph + dr + H, pw + dc : pw + dc + W, :])
+        out.append(rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=-4))
+    return out
+
+
+def _q_list(xp: jax.Array, prm: Params, spec: Spec) -> list[jax.Array]:
+    """[Q_a], Q_a = R_a + gamma * A_a * N_a (masked by ``legal``), from a padded V."""
+    shape = xp.shape[:-4] + spec.value_shape
+    qs = []
+    for a, n in enumerate(_neighbours(xp, prm, spec)):
+        r = prm.reward[a]
+        if n is None:
+            q = jnp.broadcast_to(r, shape)
+        else:
+            coef = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
+            q = r + coef * n
+        if prm.legal is not None:
+            q = jnp.where(prm.legal[a], q, -jnp.inf)
+        qs.append(jnp.broadcast_to(q, shape))
+    return qs
+
+
+def _initial_q(prm: Params, spec: Spec) -> list[jax.Array]:
+    """Q_0 = R (masked by ``legal``), broadcast to (O, H, W, B) per action."""
+    qs = []
+    for a in range(spec.num_actions):
+        q = prm.reward[a]
+        if prm.legal is not None:
+            q = jnp.where(prm.legal[a], q, -jnp.inf)
+        qs.append(jnp.broadcast_to(q, spec.value_shape))
+    return qs
+
+
+def max_chain(qs: list[jax.Array]) -> jax.Array:
+    out = qs[0]
+    for q in qs[1:]:
+        out = jnp.maximum(out, q)
+    return out
+
+
+def first_argmax(qs: list[jax.Array]) -> jax.Array:
+    """Index of the first maximising entry (ties -> lowest index), int8."""
+    if len(qs) > 127:
+        raise ValueError("at most 127 actions")
+    best = qs[0]
+    idx = jnp.zeros(best.shape, jnp.int8)
+    for a in range(1, len(qs)):
+        take = qs[a] > best
+        best = jnp.where(take, qs[a], best)
+        idx = jnp.where(take, jnp.int8(a), idx)
+    return idx
+
+
+def _one_hot(idx: jax.Array, num: int) -> jax.Array:
+    """(num,) + idx.shape bool mask."""
+    actions = jnp.arange(num, dtype=idx.dtype).reshape((num,) + (1,) * idx.ndim)
+    return idx[None] == actions
+
+
+def value_step(V: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """One backup V -> max_a Q(V) (one fused loop)."""
+    return max_chain(_q_list(pad_value(V, spec), prm, spec))
+
+
+def _sum_to(x: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Sum ``x`` over the axes that ``shape`` broadcasts (the transpose of broadcast_to)."""
+    lead = x.ndim - len(shape)
+    if lead:
+        x = x.sum(axis=tuple(range(lead)))
+    axes = tuple(i for i, (n, m) in enumerate(zip(shape, x.shape)) if n == 1 and m != 1)
+    if axes:
+        x = x.sum(axis=axes, keepdims=True)
+    return x.reshape(shape)
+
+
+def _successor_mask(spec: Spec, dtype) -> jax.Array:
+    mask = [1.0 if spec.has_successor(a) else 0.0 for a in range(spec.num_actions)]
+    return jnp.asarray(mask, dtype).reshape((spec.num_actions, 1, 1, 1, 1))
+
+
+def _coefficient(prm: Params, spec: Spec, dtype) -> jax.Array:
+    """dQ/dN = gamma * A (0 for actions without successor and where illegal), stacked."""
+    coef = prm.gamma if prm.available is None else prm.gamma * prm.available
+    coef = coef * _successor_mask(spec, dtype)
+    if prm.legal is not None:
+        coef = jnp.where(prm.legal, coef, 0.0)
+    return coef
+
+
+# --------------------------------------------------------------------------- backward pieces
+
+
+def _neighbours_stacked(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """All N_a as one (A, O, H, W, B) array (zero rows without successor); padded V."""
+    if spec.kind == "dense":
+        win = _windows(xp, spec)
+        m = prm.motion * _successor_mask(spec, xp.dtype)
+        n = None
+        for p in range(spec.sources):
+            for d, w in enumerate(win):
+                t = m[:, :, p, d, None, None, :] * w[None, p : p + 1]
+                n = t if n is None else n + t
+        return jnp.broadcast_to(n, spec.map_shape)
+    zero = jnp.zeros(spec.value_shape, xp.dtype)
+    return jnp.stack([zero if n is None else n for n in _neighbours(xp, prm, spec)])
+
+
+def _transpose_neighbours(gN: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """dV(o', s') = sum_{a, o, d} P(o', d | a, o) gN(a, o, s' - d); gN: (A, O, H, W, B)."""
+    H, W = spec.height, spec.width
+    kh, kw = spec.kernel
+    ph, pw = spec.pad
+    gNp = _pad_hw(gN, ph, pw)
+    if spec.kind == "dense":
+        m = prm.motion
+        out = None
+        for a in range(spec.num_actions):
+            if not spec.has_successor(a):
+                continue
+            for o in range(spec.orientations):
+                for d in range(kh * kw):
+                    i, j = divmod(d, kw)
+                    ii, jj = kh - 1 - i, kw - 1 - j
+                    t = m[a, o, :, d, None, None, :] * gNp[a, o : o + 1, ii : ii + H, jj : jj + W, :]
+                    out = t if out is None else out + t
+        shape = (spec.sources,) + spec.value_shape[1:]
+        return jnp.zeros(shape, gN.dtype) if out is None else jnp.broadcast_to(out, shape)
+    rows: list[Optional[jax.Array]] = [None] * spec.sources
+    for a in range(spec.num_actions):
+        for o, entry in enumerate(spec.moves[a]):
+            if entry is None:
+                continue
+            o2, dr, dc = entry
+            t = gNp[a, o : o + 1, ph - dr : ph - dr + H, pw - dc : pw - dc + W, :]
+            rows[o2] = t if rows[o2] is None else rows[o2] + t
+    zero = jnp.zeros((1,) + spec.value_shape[1:], gN.dtype)
+    rows = [zero if r is None else r for r in rows]
+    return rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=0)
+
+
+def _selected_coefficient(idx: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """gamma * A(idx(o, s), o, s) at the chosen action (0 without successor / if illegal)."""
+    out = None
+    for a in range(spec.num_actions):
+        if not spec.has_successor(a):
+            continue
+        c = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
+        if prm.legal is not None:
+            c = jnp.where(prm.legal[a], c, 0.0)
+        out = jnp.where(idx == a, c, 0.0 if out is None else out)
+    if out is None:
+        return jnp.zeros(idx.shape, prm.reward.dtype)
+    return jnp.broadcast_to(out, idx.shape)
+
+
+def _transpose_selected(gsel: jax.Array, idx: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """dV of a backup whose cotangent is one-hot: gN(a, o, s) = [idx(o, s) = a] gsel(o, s).
+
+    dV(o', s') = sum_{o, d} P(o', d | idx(o, s' - d), o) gsel(o, s' - d): per shifted read,
+    the kernel weight of the chosen action is picked by a chain of selects.
+    """
+    H, W = spec.height, spec.width
+    kh, kw = spec.kernel
+    ph, pw = spec.pad
+    gp = _pad_hw(gsel, ph, pw)
+    ip = _pad_hw(idx, ph, pw, -1)
+    if spec.kind == "dense":
+        m = prm.motion
+        out = None
+        for o in range(spec.orientations):
+            for d in range(kh * kw):
+                i, j = divmod(d, kw)
+                ii, jj = kh - 1 - i, kw - 1 - j
+                g = gp[o : o + 1, ii : ii + H, jj : jj + W, :]
+                ix = ip[o : o + 1, ii : ii + H, jj : jj + W, :]
+                w = None
+                for a in range(spec.num_actions):
+                    if spec.has_successor(a):
+                        w = jnp.where(ix == a, m[a, o, :, d, None, None, :], 0.0 if w is None else w)
+                if w is None:
+                    continue
+                out = w * g if out is None else out + w * g
+        shape = (spec.sources,) + spec.value_shape[1:]
+        return jnp.zeros(shape, gsel.dtype) if out is None else jnp.broadcast_to(out, shape)
+    rows: list[Optional[jax.Array]] = [None] * spec.sources
+    for a in range(spec.num_actions):
+        for o, entry in enumerate(spec.moves[a]):
+            if entry is None:
+                continue
+            o2, dr, dc = entry
+            sl = (slice(o, o + 1), slice(ph - dr, ph - dr + H), slice(pw - dc, pw - dc + W), slice(None))
+            t = jnp.where(ip[sl] == a, gp[sl], 0.0)
+            rows[o2] = t if rows[o2] is None else rows[o2] + t
+    zero = jnp.zeros((1,) + spec.value_shape[1:], gsel.dtype)
+    rows = [zero if r is None else r for r in rows]
+    return rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=0)
+
+
+def _motion_grad(gN: jax.Array, xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """Partial sums of dP(a, o, o', d) = sum_s gN(a, o, s) V(o', s + d) for one backup.
+
+    2D: summed over rows only,
+    (A, 1, 1, D, W, B) (a chain of multiply-adds over the rows: one vectorised loop); the
+    remaining sum over columns (and the batch, for shared kernels) happens once after the
+    K loop (``_finish_motion_grad``). 3D: (A, O, O', D, B) per sample, or (A, O, O', D, 1)
+    shared, through one matrix product.
+    """
+    win = _windows(xp, spec)
+    A, O, P, D = spec.num_actions, spec.orientations, spec.sources, len(win)
+    if O == 1 and P == 1:
+        S = jnp.stack([w[0] for w in win])  # (D, H, W, B)
+        out = None
+        for h in range(spec.height):
+            t = gN[:, 0, None, h] * S[None, :, h]  # (A, D, W, B)
+            out = t if out is None else out + t
+        return out[:, None, None]
+    if spec.per_sample_grads or prm.motion.shape[-1] > 1:
+        S = jnp.stack(win, axis=1)  # (O', D, H, W, B)
+        return jnp.einsum("aohwb,pdhwb->aopdb", gN, S)
+    n = spec.height * spec.width * spec.batch
+    S = jnp.stack([w[p] for p in range(P) for w in win], axis=-1).reshape(n, P * D)
+    dP = gN.reshape(A * O, n) @ S
+    return dP.reshape(A, O, P, D, 1)
+
+
+def _finish_motion_grad(accP: jax.Array) -> jax.Array:
+    """(A, O, O', D, B) from the partial sums of ``_motion_grad``."""
+    return accP.sum(axis=4) if accP.ndim == 6 else accP
+
+
+# --------------------------------------------------------------------------- K-loop
+
+
+def segment_length(steps: int) -> int:
+    """Checkpoint spacing of memory="recompute": about sqrt(steps)."""
+    return max(1, int(math.ceil(math.sqrt(steps))))
+
+
+def _segments(iterations: int) -> tuple[int, int, int]:
+    """(rem, seg, full): backups 1..K as a first segment of ``rem`` (maybe 0) then
+    ``full`` segments of ``seg`` backups each."""
+    seg = segment_length(iterations)
+    full, rem = divmod(iterations, seg)
+    return rem, seg, full
+
+
+def _initial_value(prm: Params, spec: Spec, v0: Optional[jax.Array]) -> jax.Array:
+    if v0 is not None:
+        return jnp.broadcast_to(v0, spec.value_shape)
+    return max_chain(_initial_q(prm, spec))
+
+
+def _interior(xp: jax.Array, spec: Spec) -> jax.Array:
+    ph, pw = spec.pad
+    return xp[..., ph : ph + spec.height, pw : pw + spec.width, :]
+
+
+def _padded_step(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """One backup on a zero-padded V, returning the padded result (the loop carries the
+    padded map, so that no separate padding pass runs per backup)."""
+    return pad_value(max_chain(_q_list(xp, prm, spec)), spec)
+
+
+def _run(V: jax.Array, prm: Params, spec: Spec, length: int) -> jax.Array:
+    """``length`` backups from V."""
+    if length == 0:
+        return V
+    step = lambda x, _: (_padded_step(x, prm, spec), None)
+    # unrolled twice: two buffers alternate, so the loop needs no copy per backup
+    xp = lax.scan(step, pad_value(V, spec), None, length=length, unroll=2)[0]
+    return _interior(xp, spec)
+
+
+def _run_keeping_inputs(V: jax.Array, prm: Params, spec: Spec, length: int):
+    """``length`` backups from V; also the stack of their inputs."""
+
+    def body(x, _):
+        return _padded_step(x, prm, spec), _interior(x, spec)
+
+    xp, inputs = lax.scan(body, pad_value(V, spec), None, length=length, unroll=2)
+    return _interior(xp, spec), inputs
+
+
+def _last_backup(V: jax.Array, prm: Params, spec: Spec):
+    qs = _q_list(pad_value(V, spec), prm, spec)
+    return max_chain(qs), jnp.stack(qs)
+
+
+def forward(
+    prm: Params, v0: Optional[jax.Array], spec: Spec, iterations: int, memory: str,
+    residuals: bool = True,
+):
+    """(V_K, Q_K) and (with ``residuals``) what the backward pass needs."""
+    V0 = _initial_value(prm, spec, v0)
+    if iterations == 0:
+        return (V0, jnp.stack(_initial_q(prm, spec))), None
+    if not residuals:
+        return _last_backup(_run(V0, prm, spec, iterations - 1), prm, spec), None
+    if memory == "store":
+        V, Vs = _run_keeping_inputs(V0, prm, spec, iterations)
+        Q = jnp.stack(_q_list(pad_value(Vs[iterations - 1], spec), prm, spec))
+        return (V, Q), (Vs, None, None)
+    rem, seg, full = _segments(iterations)
+    V = _run(V0, prm, spec, rem)
+    starts = None
+    if full > 1:
+        V, starts = lax.scan(lambda v, _: (_run(v, prm, spec, seg), v), V, None, length=full - 1)
+    last_start = V
+    out = _last_backup(_run(V, prm, spec, seg - 1), prm, spec)
+    return out, (starts, last_start, V0)
+
+
+def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry, prm: Params, spec: Spec):
+    """Backpropagate through the backups whose inputs are Vs[count-1], ..., Vs[0]
+    (one-hot dQ = onehot(idx) * dV' each), carry = (dV', accR, accG, accP, pending)."""
+    if count == 0:
+        return carry
+    coef = _coefficient(prm, spec, Vs.dtype)
+
+    def body(j, carry):
+        gV, accR, accG, accP, pending = carry
+        i = count - 1 - j
+        # padding the stored V materialises it: the fused loops below read a plain buffer
+        xp = pad_value(lax.dynamic_index_in_dim(Vs, i, keepdims=False), spec)
+        idx = lax.dynamic_index_in_dim(idxs, i, keepdims=False)
+        onehot = _one_hot(idx, spec.num_actions)
+        if prm.legal is not None:
+            onehot = onehot & prm.legal
+        dQ = jnp.where(onehot, gV[None], 0.0)
+        accR = accR + dQ
+        accG = accG + dQ * _neighbours_stacked(xp, prm, spec)
+        gsel = gV * _selected_coefficient(idx, prm, spec)
+        if pending is not None:
+            accP = accP + _motion_grad(*pending, prm, spec)
+            pending = (jnp.where(onehot, gV[None] * coef, 0.0), xp)
+        gV = _transpose_selected(gsel, idx, prm, spec)
+        return gV, accR, accG, accP, pending
+
+    return lax.fori_loop(0, count, body, carry)
+
+
+def _segment_backward(Vs: jax.Array, carry, prm: Params, spec: Spec, gQ=None):
+    """All backups of one segment (inputs Vs), last first; with ``gQ`` the last backup of
+    the segment is the K-th, whose returned Q carries the cotangent gQ."""
+    idxs = first_argmax(_q_list(pad_value(Vs, spec), prm, spec))  # one batched pass
+    n = Vs.shape[0]
+    if gQ is None:
+        return _reverse(Vs, idxs, n, carry, prm, spec)
+    gV, *_ = carry
+    xp, idx = pad_value(Vs[n - 1], spec), idxs[n - 1]
+    onehot = _one_hot(idx, spec.num_actions)
+    dQ = gQ + jnp.where(onehot, gV[None], 0.0)
+    if prm.legal is not None:
+        dQ = jnp.where(prm.legal, dQ, 0.0)
+    accR = dQ
+    accG = dQ * _neighbours_stacked(xp, prm, spec)
+    gN = dQ * _coefficient(prm, spec, dQ.dtype)
+    accP = pending = None
+    if spec.kind == "dense":
+        pending = (gN, xp)
+        shape = jax.eval_shape(lambda: _motion_grad(gN, xp, prm, spec))
+        accP = jnp.zeros(shape.shape, shape.dtype)
+    carry = (_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
+    return _reverse(Vs, idxs, n - 1, carry, prm, spec)
+
+
+def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residuals, cotangents):
+    """Cotangents (Params, dv0) of ``forward``'s outputs (see the module docstring)."""
+    gV, gQ = cotangents
+    dtype = prm.reward.dtype
+    gV = jnp.broadcast_to(jnp.asarray(gV, dtype), spec.value_shape)
+    gQ = jnp.broadcast_to(jnp.asarray(gQ, dtype), spec.map_shape)
+    V0 = None
+    if iterations == 0:  # outputs: V_0 and Q_0 = R
+        dQ = gQ
+        if v0 is None:  # V_0 = max_a R
+            onehot = _one_hot(first_argmax(_initial_q(prm, spec)), spec.num_actions)
+            dQ = dQ + jnp.where(onehot, gV[None], 0.0)
+        if prm.legal is not None:
+            dQ = jnp.where(prm.legal, dQ, 0.0)
+        accR, accG, accP = dQ, jnp.zeros(spec.map_shape, dtype), None
+    else:
+        carry = (gV, None, None, None, None)
+        if memory == "store":
+            Vs, _, _ = residuals
+            carry = _segment_backward(Vs, carry, prm, spec, gQ)
+        else:
+            starts, last_start, V0 = residuals
+            rem, seg, full = _segments(iterations)
+            _, Vs = _run_keeping_inputs(last_start, prm, spec, seg)
+            carry = _segment_backward(Vs, carry, prm, spec, gQ)
+            if full > 1:
+
+                def segment(carry, start):
+                    _, Vs = _run_keeping_inputs(start, prm, spec, seg)
+                    return _segment_backward(Vs, carry, prm, spec), None
+
+                carry = lax.scan(segment, carry, starts, reverse=True)[0]
+            if rem:
+                _, Vs = _run_keeping_inputs(V0, prm, spec, rem)
+                carry = _segment_backward(Vs, carry, prm, spec)
+        gV, accR, accG, accP, pending = carry
+        if pending is not None:
+            accP = accP + _motion_grad(*pending, prm, spec)
+    dv0 = None
+    if v0 is not None:
+        dv0 = _sum_to(gV, jnp.shape(v0))
+    elif iterations > 0:
+        onehot = _one_hot(first_argmax(_initial_q(prm, spec)), spec.num_actions)
+        if prm.legal is not None:
+            onehot = onehot & prm.legal
+        accR = accR + jnp.where(onehot, gV[None], 0.0)
+    d_reward = _sum_to(accR, prm.reward.shape)
+    d_available = None
+    gamma_b = prm.gamma.reshape((1,) * 4 + prm.gamma.shape)
+    if prm.available is not None:
+        d_available = _sum_to(gamma_b * accG, prm.available.shape)
+        weighted = prm.available * accG
+    else:
+        weighted = accG
+    d_gamma = _sum_to(jnp.sum(weighted, axis=(0, 1, 2, 3)), prm.gamma.shape)
+    d_motion = None
+    if spec.kind == "dense":
+        target = prm.motion.shape
+        if spec.per_sample_grads:
+            target = target[:-1] + (spec.batch,)
+        accP = jnp.zeros(target, dtype) if accP is None else _finish_motion_grad(accP)
+        d_motion = _sum_to(accP * _successor_mask(spec, dtype), target)
+    return Params(d_motion, d_available, d_reward, d_gamma, None), dv0
+
+
+def make_loop(spec: Spec, iterations: int, memory: str, has_v0: bool):
+    """custom_vjp function (prm, v0) -> (V_K, Q_K) running ``iterations`` backups."""
+
+    @jax.custom_vjp
+    def run(prm: Params, v0):
+        return forward(prm, v0, spec, iterations, memory, residuals=False)[0]
+
+    def run_fwd(prm: Params, v0):
+        out, residuals = forward(prm, v0, spec, iterations, memory)
+        return out, (prm, v0, residuals)
+
+    def run_bwd(saved, cotangents):
+        prm, v0, residuals = saved
+        return backward(prm, v0, spec, iterations, memory, residuals, cotangents)
+
+    run.defvjp(run_fwd, run_bwd)
+    return run
+
+
+def fixed_point(prm: Params, v0: Optional[jax.Array], spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """Backups until V stops changing (at most O*H*W of them); returns the last (V, Q).
+
+    Every sample of the batch runs the same number of backups; a sample that has reached
+    its fixed point stays there (V' = V exactly), so each sample's result equals its
+    own run.
+    """
+    V0 = _initial_value(prm, spec, v0)
+    limit = spec.orientations * spec.height * spec.width
+    V1 = value_step(V0, prm, spec)
+
+    def cond(carry):
+        k, V, V_prev = carry
+        return (k < limit) & jnp.any(V != V_prev)
+
+    def body(carry):
+        k, V, _ = carry
+        return k + 1, value_step(V, prm, spec), V
+
+    _, V, V_prev = lax.while_loop(cond, body, (1, V1, V0))
+    _, Q = _last_backup(V_prev, prm, spec)
+    return V, Q
