@@ -1,0 +1,118 @@
+"""The typed, frozen training configuration and the thesis' settings (options.md).
+
+Fields marked static (``pytree_node=False``) fix the program's structure: shapes, loop
+lengths, which environment. The others are pytree leaves, so a sweep can ``jax.vmap``
+over them (e.g. learning rates) inside one compiled program.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from flax import struct
+
+from jaxplan.errors import ConfigError
+
+ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac")
+CORRIDOR_STEPS: dict[int, int] = {3: 8_000, 10: 40_000, 20: 100_000}
+SETTINGS: tuple[str, ...] = tuple(f"corridor-{n}" for n in CORRIDOR_STEPS) + ("cartpole",)
+
+
+def _static(default: Any) -> Any:
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class TrainConfig:
+    """One training run of one agent (SB3 PPO semantics; defaults are SB3's)."""
+
+    # --- structure (static) ---
+    algorithm: str = _static("ppo")
+    env: str = _static("Corridor-v0")
+    env_kwargs: tuple[tuple[str, Any], ...] = _static(())  # e.g. (("length", 3),)
+    total_steps: int = _static(8_000)  # rounded up to whole rollouts, as SB3 does
+    n_envs: int = _static(1)
+    n_steps: int = _static(64)  # rollout length per env
+    batch_size: int = _static(256)  # minibatch size; >= n_envs * n_steps means full batch
+    n_epochs: int = _static(10)
+    n_options: int = _static(4)
+    hidden: tuple[int, ...] = _static((64, 64))  # policy / value / transition MLPs
+    mixer_dim: int = _static(128)  # SOAP/PPOEM transition feature mixer width
+    lstm_hidden: int = _static(64)
+    anneal_lr: bool = _static(False)  # lr * progress_remaining (rl-zoo "lin_")
+    anneal_clip: bool = _static(False)
+    adam_eps: float = _static(1e-5)
+    return_window: int = _static(100)  # "return" = mean of the last 100 training episodes
+    curve_points: int = _static(100)  # learning-curve points kept (downsampled updates)
+    eval_envs: int = _static(32)  # greedy evaluation episodes
+    eval_steps: int = _static(0)  # steps per evaluation episode; 0 = the env's max_steps
+    # --- sweepable hyperparameters (pytree leaves) ---
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    option_ent_coef: float = 0.01  # PPOC: entropy bonus of the policy over options
+    termination_reg: float = 0.01  # PPOC: margin added to the termination advantage
+
+    @property
+    def rollout_size(self) -> int:
+        return self.n_envs * self.n_steps
+
+    @property
+    def n_updates(self) -> int:
+        return -(-self.total_steps // self.rollout_size)
+
+    def validate(self) -> "TrainConfig":
+        if self.algorithm not in ALGORITHMS:
+            raise ConfigError(f"unknown algorithm {self.algorithm!r}; allowed: {', '.join(ALGORITHMS)}")
+        for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "n_options"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        mb = min(self.batch_size, self.rollout_size)
+        if self.rollout_size % mb:
+            raise ConfigError(
+                f"batch_size {self.batch_size} must divide n_envs * n_steps = {self.rollout_size}"
+            )
+        if self.algorithm == "ppo-lstm" and mb % self.n_steps:
+            raise ConfigError(
+                f"ppo-lstm trains on whole rollout sequences: batch_size {self.batch_size} must be "
+                f"a multiple of n_steps {self.n_steps}"
+            )
+        return self
+
+
+def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfig:
+    """The thesis' hyperparameters for ``setting`` (options.md), with ``overrides``.
+
+    corridor-L: 1 env, n_steps 64, batch 256, 10 epochs, gamma 0.99, lambda 1, ent 0,
+    clip 0.2, lr 3e-4, 8k / 40k / 100k steps for L = 3 / 10 / 20.
+    cartpole: rl-zoo's tuned CartPole-v1: 8 envs, 1e5 steps, n_steps 32, batch 256,
+    lambda 0.8, gamma 0.98, 20 epochs, lr 1e-3 and clip 0.2 both decayed linearly.
+    """
+    if setting.startswith("corridor-"):
+        try:
+            length = int(setting.split("-", 1)[1])
+        except ValueError:
+            raise ConfigError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}") from None
+        base: dict[str, Any] = dict(
+            env="Corridor-v0", env_kwargs=(("length", length),),
+            total_steps=CORRIDOR_STEPS.get(length, 5_000 * length), n_envs=1, n_steps=64,
+            batch_size=256, n_epochs=10, gamma=0.99, gae_lambda=1.0, ent_coef=0.0,
+            clip_range=0.2, learning_rate=3e-4,
+        )
+    elif setting == "cartpole":
+        base = dict(
+            env="CartPole-v1", env_kwargs=(), total_steps=100_000, n_envs=8, n_steps=32,
+            batch_size=256, n_epochs=20, gamma=0.98, gae_lambda=0.8, ent_coef=0.0,
+            learning_rate=1e-3, clip_range=0.2, anneal_lr=True, anneal_clip=True,
+        )
+    else:
+        raise ConfigError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
+    base.update(overrides)
+    try:
+        return TrainConfig(algorithm=algorithm, **base).validate()
+    except TypeError as e:
+        raise ConfigError(f"bad training option: {e}") from None

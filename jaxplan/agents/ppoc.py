@@ -1,0 +1,141 @@
+"""PPOC: the Option-Critic architecture trained with PPO (Klissarov et al. 2017; thesis
+sec. "Option-Critic architecture"; options.md).
+
+Heads on a policy MLP (2 x 64 tanh): intra-option policies pi(a|s,z) (Linear(-> O A)),
+the policy over options pi_Omega(z|s) and terminations beta(s,z) = sigmoid(.); the value
+MLP gives Q(s, .) (Linear(-> O)). Option choice at step t (``option_choice_probs``):
+
+    b = beta(s_t, z_{t-1}) (b = 1 at an episode start),
+    P(z | s_t, z_{t-1}) = (1 - b) onehot(z_{t-1}) + b pi_Omega(z | s_t);  z_t ~ P,  a_t ~ pi(.|s_t, z_t).
+
+GAE runs on the sampled option's Q(s_t, z_t). Loss: PPO clip on log pi(a|s, z_t),
+vf_coef * MSE on Q(s_t, z_t), option-policy loss -log pi_Omega(z_t|s_t) A, option entropy
+bonus 0.01, and the termination loss beta(s_t, z_{t-1}) * [Q(s_t, z_{t-1}) - V_Omega(s_t) + 0.01]
+with the bracket (the termination advantage) detached.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxplan.agents import networks as nn
+from jaxplan.agents.core import Algorithm, Transition, gae, normalize, ppo_clip_objective
+from jaxplan.agents.networks import ActionSpec, Params
+
+
+def option_critic_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
+    O, width = config.n_options, config.hidden[-1]
+    ks = jax.random.split(key, 6)
+    return {
+        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
+        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
+        "head": nn.head_init(ks[2], width, spec, O, gain=0.01),
+        "option": nn.dense_init(ks[3], width, O, gain=0.01),
+        "termination": nn.dense_init(ks[4], width, O, gain=0.01),
+        "q": nn.dense_init(ks[5], width, O, gain=1.0),
+    }
+
+
+def option_critic_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
+    """(action dists (..., O, n), option logits (..., O), termination probs (..., O), Q (..., O))."""
+    latent = nn.mlp(params["pi"], obs)
+    dist = nn.head_apply(params["head"], latent, spec, n_options)
+    option_logits = nn.dense(params["option"], latent)
+    termination = jax.nn.sigmoid(nn.dense(params["termination"], latent))
+    q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
+    return dist, option_logits, termination, q
+
+
+def _pick(x: jax.Array, index: jax.Array) -> jax.Array:
+    """x[..., index] for a batch of indices."""
+    return jnp.take_along_axis(x, index[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def option_choice_probs(termination: jax.Array, option_policy: jax.Array, prev_option: jax.Array, start: jax.Array) -> jax.Array:
+    """P(z | s, z_prev) = (1 - b) onehot(z_prev) + b pi_Omega(z | s), b = beta(s, z_prev), 1 at a start."""
+    b = jnp.where(start, 1.0, _pick(termination, prev_option))[..., None]
+    stay = jax.nn.one_hot(prev_option, option_policy.shape[-1], dtype=option_policy.dtype)
+    return (1.0 - b) * stay + b * option_policy
+
+
+def termination_advantage(q: jax.Array, option_policy: jax.Array, prev_option: jax.Array, margin: float | jax.Array) -> jax.Array:
+    """Detached Q(s, z_prev) - sum_z pi_Omega(z|s) Q(s, z) + margin (no gradient to Q or pi_Omega)."""
+    advantage = _pick(q, prev_option) - jnp.sum(option_policy * q, axis=-1) + margin
+    return jax.lax.stop_gradient(advantage)
+
+
+def termination_loss(params: Params, obs: jax.Array, prev_option: jax.Array, start: jax.Array,
+                     spec: ActionSpec, n_options: int, margin: float | jax.Array) -> jax.Array:
+    """mean over non-start steps of beta(s_t, z_{t-1}) * termination_advantage (to minimise)."""
+    _, option_logits, termination, q = option_critic_forward(params, obs, spec, n_options)
+    adv = termination_advantage(q, jax.nn.softmax(option_logits, axis=-1), prev_option, margin)
+    mask = 1.0 - start.astype(jnp.float32)
+    return jnp.sum(mask * _pick(termination, prev_option) * adv) / jnp.maximum(mask.sum(), 1.0)
+
+
+class OptionCriticAgent(Algorithm):
+    """Rollout shared by PPOC and DAC: sample z_t from P(.|s_t, z_{t-1}), then a_t."""
+
+    def init_params(self, key, obs_dim, spec, config):
+        return option_critic_init(key, obs_dim, spec, config)
+
+    def initial_memory(self, config, spec):
+        return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
+
+    def _choose(self, params, memory, obs, key, config, spec, greedy):
+        dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
+        probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
+        k_option, k_action = jax.random.split(key)
+        if greedy:
+            option = jnp.argmax(probs).astype(jnp.int32)
+            action = nn.mode_head(dist, option, spec)
+        else:
+            option = jax.random.categorical(k_option, jnp.log(probs)).astype(jnp.int32)
+            action = nn.sample_head(k_action, params["head"], dist, option, spec)
+        logp = nn.log_prob(params["head"], dist, action, spec)[option]
+        record = {"logp": logp, "option": option, "prev_option": memory["option"], "start": memory["start"],
+                  "option_logp": jnp.log(probs[option])}
+        memory_next = {"option": option, "start": jnp.zeros((), bool)}
+        return action, memory_next, record, probs, q
+
+    def act(self, params, memory, obs, key, config, spec, greedy):
+        action, memory_next, record, _, q = self._choose(params, memory, obs, key, config, spec, greedy)
+        record["value"] = q[record["option"]]
+        return action, memory_next, record
+
+    def value(self, params, memory, obs, config, spec):
+        """E_{z ~ P(.|s, z_prev)} Q(s, z): the value before the option is drawn."""
+        _, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
+        probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
+        return jnp.sum(probs * q)
+
+
+class PPOC(OptionCriticAgent):
+    name = "ppoc"
+
+    def prepare(self, traj: Transition, next_values, config):
+        adv, ret = gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
+                       config.gamma, config.gae_lambda)
+        rec = traj.record
+        return {"obs": traj.obs, "action": traj.action, "logp": rec["logp"], "option": rec["option"],
+                "prev_option": rec["prev_option"], "start": rec["start"], "adv": adv, "ret": ret}
+
+    def loss(self, params, batch, config, spec, clip):
+        O = config.n_options
+        dist, option_logits, _, q = option_critic_forward(params, batch["obs"], spec, O)
+        option = batch["option"]
+        logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
+        adv = normalize(batch["adv"])
+        policy_loss = -ppo_clip_objective(jnp.exp(logp - batch["logp"]), adv, clip).mean()
+        value_loss = jnp.mean((batch["ret"] - _pick(q, option)) ** 2)
+        log_option_policy = jax.nn.log_softmax(option_logits, axis=-1)
+        option_loss = -jnp.mean(_pick(log_option_policy, option) * adv)
+        option_entropy = -jnp.mean(jnp.sum(jnp.exp(log_option_policy) * log_option_policy, axis=-1))
+        term_loss = termination_loss(params, batch["obs"], batch["prev_option"], batch["start"], spec, O,
+                                     config.termination_reg)
+        ent = _pick(nn.entropy(params["head"], dist, spec), option).mean()
+        loss = (policy_loss + config.vf_coef * value_loss - config.ent_coef * ent + option_loss
+                - config.option_ent_coef * option_entropy + term_loss)
+        return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
+                      "option_loss": option_loss, "termination_loss": term_loss}

@@ -1,0 +1,122 @@
+"""Benchmark suite module for the option-discovery agents (``soap-corridor``, ``soap-classic``).
+
+Implements jaxplan.runner.api: one configuration = one agent on one setting, all seeds
+trained in one vmapped program (``ctx.run_seeds``). Per-seed metrics: ``return`` (mean
+of the last 100 training episodes, the thesis' metric), ``greedy_return`` (greedy
+evaluation after training) and ``episodes``. Extras: the learning curve of every seed,
+throughput (environment steps per second summed over seeds, compile time apart) and the
+full training configuration.
+
+Preset options (all optional): ``total_steps`` (int, replaces the thesis' budget),
+``steps_scale`` (float, multiplies it), ``eval_envs`` (int), ``n_options`` (int).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from jaxplan.agents.config import ALGORITHMS, SETTINGS, TrainConfig, setting_config  # noqa: F401 (the runner reads SETTINGS)
+from jaxplan.agents.train import make_train
+from jaxplan.errors import ConfigError
+from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+
+VARIANTS: tuple[str, ...] = ("default",)
+OPTIONS: dict[str, type] = {"total_steps": int, "steps_scale": float, "eval_envs": int, "n_options": int}
+LABELS = {"ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP", "ppoem": "PPOEM", "ppo-lstm": "PPO-LSTM", "dac": "DAC"}
+
+
+def training_config(algorithm: str, setting: str, options: Mapping[str, Any]) -> TrainConfig:
+    """The thesis' configuration for (algorithm, setting), adjusted by the preset options."""
+    unknown = sorted(set(options) - set(OPTIONS))
+    if unknown:
+        raise ConfigError(f"unknown option {unknown[0]!r}; allowed: {', '.join(OPTIONS)}")
+    for name, value in options.items():
+        kind = OPTIONS[name]
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) if kind is float else (
+            isinstance(value, int) and not isinstance(value, bool))
+        if not ok or value <= 0:
+            raise ConfigError(f"option {name} must be a positive {kind.__name__}, got {value!r}")
+    overrides: dict[str, Any] = {}
+    if "eval_envs" in options:
+        overrides["eval_envs"] = int(options["eval_envs"])
+    if "n_options" in options:
+        overrides["n_options"] = int(options["n_options"])
+    config = setting_config(algorithm, setting, **overrides)
+    steps = int(options.get("total_steps", config.total_steps))
+    steps = max(int(round(steps * float(options.get("steps_scale", 1.0)))), config.rollout_size)
+    return config.replace(total_steps=steps).validate()
+
+
+def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
+    config = training_config(cfg.algorithm, cfg.setting, cfg.options)
+    ctx.progress(f"{cfg.label}: {config.n_updates} updates of {config.rollout_size} steps, {len(cfg.seeds)} seeds")
+    run = ctx.run_seeds(make_train(config), cfg.seeds)
+    out = run.outputs
+    metrics = [
+        {"return": float(out["return"][i]), "greedy_return": float(out["greedy_return"][i]),
+         "episodes": float(out["episodes"][i])}
+        for i in range(len(cfg.seeds))
+    ]
+    steps = config.n_updates * config.rollout_size
+    extras = {
+        "total_steps": steps,
+        "steps_per_second": steps * len(cfg.seeds) / max(run.run_seconds, 1e-9),
+        "steps_per_second_per_seed": steps / max(run.run_seconds, 1e-9),
+        "curve_steps": [int(s) for s in np.asarray(out["curve_steps"][0])],
+        "curve_return": [[_finite(v) for v in row] for row in np.asarray(out["curve_return"])],
+        "config": _jsonable(config),
+    }
+    return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds, extras=extras)
+
+
+def _finite(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _jsonable(config: TrainConfig) -> dict[str, Any]:
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        out[f.name] = [list(x) if isinstance(x, tuple) else x for x in v] if isinstance(v, tuple) else v
+    return out
+
+
+def write_artifacts(records: Sequence[Mapping[str, Any]], out_dir: Path, preset_name: str,
+                    options: Mapping[str, Any], extras: Mapping[str, Any] | None = None) -> None:
+    """One learning-curve PNG per setting: mean over seeds and the min-max band, per agent."""
+    if not extras:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_setting: dict[str, list[tuple[str, Mapping[str, Any]]]] = {}
+    for label, extra in extras.items():
+        algorithm, setting, _ = label.split("/")
+        if "curve_return" in extra:
+            by_setting.setdefault(setting, []).append((algorithm, extra))
+    for setting, runs in by_setting.items():
+        fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+        for algorithm, extra in sorted(runs, key=lambda r: ALGORITHMS.index(r[0]) if r[0] in ALGORITHMS else 99):
+            steps = np.asarray(extra["curve_steps"], float)
+            curves = np.array([[np.nan if v is None else v for v in row] for row in extra["curve_return"]], float)
+            with np.errstate(all="ignore"):
+                mean = np.nanmean(curves, axis=0)
+                low, high = np.nanmin(curves, axis=0), np.nanmax(curves, axis=0)
+            line, = ax.plot(steps, mean, label=LABELS.get(algorithm, algorithm), lw=1.5)
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("episode return (mean of last 100)")
+        ax.set_title(f"{setting}: mean and min-max over seeds ({preset_name} preset)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        fig.savefig(Path(out_dir) / f"curves_{setting}.png")
+        plt.close(fig)

@@ -1,0 +1,195 @@
+"""The shared PPO core's pure pieces: GAE, normalisation, schedules, episode statistics,
+minibatching, initialisation, distributions, configuration and suite options."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy import stats
+
+from jaxplan.agents import networks as nn
+from jaxplan.agents.config import TrainConfig, setting_config
+from jaxplan.agents.core import (
+    EpisodeBuffer,
+    _minibatches,
+    gae,
+    normalize,
+    ppo_clip_objective,
+    progress_remaining,
+)
+from jaxplan.agents.suite import training_config
+from jaxplan.errors import ConfigError
+
+_gae = jax.jit(gae)
+
+
+def _loop_gae(r, v, nv, term, done, gamma, lam):
+    adv = np.zeros_like(v)
+    nxt = np.zeros_like(v[0])
+    for t in reversed(range(len(r))):
+        delta = r[t] + gamma * (1 - term[t]) * nv[t] - v[t]
+        nxt = delta + gamma * lam * (1 - done[t]) * nxt
+        adv[t] = nxt
+    return adv
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from([(1, 1), (9, 3)]), st.floats(0.5, 1.0), st.floats(0.0, 1.0), st.integers(0, 2**31 - 1))
+def test_gae_equals_a_direct_python_loop(shape, gamma, lam, seed):
+    rng = np.random.default_rng(seed)
+    r, v, nv = (rng.normal(size=shape).astype(np.float32) for _ in range(3))
+    done = rng.random(shape) < 0.3
+    term = done & (rng.random(shape) < 0.5)
+    adv, ret = _gae(r, v, nv, term, done, gamma, lam)
+    expected = _loop_gae(r, v, nv, term, done, gamma, lam)
+    np.testing.assert_allclose(adv, expected, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ret, expected + v, rtol=1e-4, atol=1e-5)
+
+
+def test_gae_bootstraps_truncation_but_not_termination():
+    v = np.zeros((1, 1), np.float32)
+    nv = np.full((1, 1), 10.0, np.float32)
+    r = np.ones((1, 1), np.float32)
+    trunc_adv, _ = _gae(r, v, nv, np.zeros((1, 1), bool), np.ones((1, 1), bool), 0.9, 0.95)
+    term_adv, _ = _gae(r, v, nv, np.ones((1, 1), bool), np.ones((1, 1), bool), 0.9, 0.95)
+    assert float(trunc_adv[0, 0]) == pytest.approx(1 + 0.9 * 10)
+    assert float(term_adv[0, 0]) == pytest.approx(1.0)
+
+
+def test_gae_broadcasts_over_trailing_value_axes():
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(5, 2)).astype(np.float32)
+    v, nv = rng.normal(size=(2, 5, 2, 3)).astype(np.float32)
+    done = rng.random((5, 2)) < 0.4
+    adv, _ = _gae(r, v, nv, done, done, 0.99, 0.9)
+    for k in range(3):
+        np.testing.assert_allclose(adv[..., k], _loop_gae(r, v[..., k], nv[..., k], done, done, 0.99, 0.9),
+                                   rtol=1e-4, atol=1e-5)
+
+
+def test_normalize_uses_unbiased_std_like_torch():
+    x = jnp.asarray([1.0, 2.0, 4.0, 7.0])
+    np.testing.assert_allclose(normalize(x), (np.asarray(x) - 3.5) / (np.std(np.asarray(x), ddof=1) + 1e-8), rtol=1e-6)
+
+
+def test_ppo_clip_objective():
+    adv = jnp.asarray([1.0, 1.0, -1.0, -1.0])
+    ratio = jnp.asarray([1.5, 0.5, 1.5, 0.5])
+    np.testing.assert_allclose(ppo_clip_objective(ratio, adv, 0.2), [1.2, 0.5, -1.5, -0.8], rtol=1e-6)
+    grad = jax.grad(lambda r: ppo_clip_objective(r, adv, 0.2).sum())(ratio)
+    np.testing.assert_allclose(grad, [0.0, 1.0, -1.0, 0.0])  # no gradient outside the trust region
+
+
+def test_progress_remaining_follows_sb3():
+    config = setting_config("ppo", "cartpole")  # 1e5 steps, 256 per rollout -> 391 rollouts
+    assert config.n_updates == 391
+    p = np.asarray(progress_remaining(jnp.arange(config.n_updates), config))
+    assert p[0] == pytest.approx(1 - 256 / 1e5)
+    assert p[-1] == 0.0 and np.all(np.diff(p) <= 0)
+
+
+def test_episode_buffer_keeps_the_last_window_in_env_order():
+    buf = EpisodeBuffer.create(4)
+    assert math.isnan(float(buf.mean()))
+    buf = buf.add(jnp.asarray([True, False, True]), jnp.asarray([1.0, 99.0, 2.0]))
+    assert int(buf.count) == 2 and float(buf.mean()) == pytest.approx(1.5)
+    buf = buf.add(jnp.asarray([True, True, True]), jnp.asarray([3.0, 4.0, 5.0]))
+    assert int(buf.count) == 5
+    # the ring now holds the last four: 2, 3, 4, 5
+    assert float(buf.mean()) == pytest.approx(3.5)
+    assert sorted(np.asarray(buf.returns).tolist()) == [2.0, 3.0, 4.0, 5.0]
+
+
+def test_minibatches_are_a_permutation_and_sequences_keep_time_order():
+    config = TrainConfig(n_envs=4, n_steps=6, batch_size=12)
+    batch = {"x": jnp.arange(24).reshape(6, 4), "y": jnp.arange(24).reshape(6, 4) * 10}
+    flat = _minibatches(batch, jax.random.key(0), config, sequences=False)
+    assert flat["x"].shape == (2, 12)
+    assert sorted(np.asarray(flat["x"]).ravel().tolist()) == list(range(24))
+    np.testing.assert_array_equal(flat["y"], flat["x"] * 10)  # fields stay aligned
+    seq = _minibatches(batch, jax.random.key(0), config, sequences=True)
+    assert seq["x"].shape == (2, 6, 2)  # (minibatch, time, envs)
+    x = np.asarray(seq["x"])
+    np.testing.assert_array_equal(np.diff(x, axis=1), 4)  # consecutive steps of one env
+    assert sorted(x[:, 0].ravel().tolist()) == [0, 1, 2, 3]
+
+
+_orthogonal = jax.jit(nn.orthogonal, static_argnums=(1, 2, 3))
+
+
+def test_orthogonal_init_is_orthonormal_and_haar():
+    for n_in, n_out in [(5, 64), (64, 64), (64, 3)]:
+        w = np.asarray(_orthogonal(jax.random.key(n_in), n_in, n_out, 2.0))
+        gram = w.T @ w if n_in >= n_out else w @ w.T
+        np.testing.assert_allclose(gram, 4.0 * np.eye(min(n_in, n_out)), atol=1e-4)
+    # Haar: an entry of a random orthogonal n x n matrix has mean 0 and variance 1/n.
+    keys = jax.random.split(jax.random.key(0), 200)
+    rows = jax.jit(jax.vmap(lambda k: nn.orthogonal(k, 16, 16)[0]))(keys)
+    entries = np.asarray(rows).ravel()
+    assert abs(entries.mean()) < 0.02 and entries.var() == pytest.approx(1 / 16, rel=0.15)
+
+
+def test_distributions_match_scipy():
+    spec = nn.ActionSpec(False, 3, (-1.0,) * 3, (1.0,) * 3)
+    p = nn.head_init(jax.random.key(0), 4, spec, 2)
+    p["log_std"] = jnp.asarray([[0.1, -0.3, 0.5], [0.0, 0.2, -1.0]])
+    mean = jnp.asarray([[0.5, -0.2, 0.1], [1.0, 0.0, -0.5]])
+    a = jnp.asarray([0.3, 0.1, -0.4])
+    lp = np.asarray(nn.log_prob(p, mean, a, spec))
+    for h in range(2):
+        ref = stats.norm(np.asarray(mean[h]), np.exp(np.asarray(p["log_std"][h]))).logpdf(np.asarray(a)).sum()
+        assert lp[h] == pytest.approx(ref, rel=1e-5)
+        ent = stats.norm(0, np.exp(np.asarray(p["log_std"][h]))).entropy().sum()
+        assert float(nn.entropy(p, mean, spec)[h]) == pytest.approx(ent, rel=1e-5)
+    np.testing.assert_allclose(spec.to_env(jnp.asarray([2.0, -3.0, 0.5])), [1.0, -1.0, 0.5])
+    dspec = nn.ActionSpec(True, 3)
+    logits = jnp.asarray([[0.0, 1.0, 2.0]])
+    ref = np.log(np.exp([0, 1, 2]) / np.exp([0, 1, 2]).sum())
+    assert float(nn.log_prob({}, logits, jnp.int32(2), dspec)[0]) == pytest.approx(ref[2], rel=1e-6)
+    assert float(nn.entropy({}, logits, dspec)[0]) == pytest.approx(-(np.exp(ref) * ref).sum(), rel=1e-6)
+
+
+def test_lstm_step_matches_the_gate_equations():
+    p = nn.lstm_init(jax.random.key(0), 3, 2)
+    x, h, c = jnp.asarray([0.1, -0.2, 0.3]), jnp.asarray([0.5, -0.5]), jnp.asarray([1.0, 0.0])
+    z = np.concatenate([x, h]) @ np.asarray(p["w"]) + np.asarray(p["b"])
+    sig = lambda v: 1 / (1 + np.exp(-v))  # noqa: E731
+    i, f, g, o = z[:2], z[2:4], z[4:6], z[6:]
+    c_ref = sig(f) * np.asarray(c) + sig(i) * np.tanh(g)
+    h2, c2 = nn.lstm_step(p, (h, c), x)
+    np.testing.assert_allclose(c2, c_ref, rtol=1e-5)
+    np.testing.assert_allclose(h2, sig(o) * np.tanh(c_ref), rtol=1e-5)
+
+
+def test_settings_follow_the_thesis():
+    c = setting_config("soap", "corridor-20")
+    assert (c.total_steps, c.n_envs, c.n_steps, c.batch_size, c.n_epochs) == (100_000, 1, 64, 256, 10)
+    assert (c.gamma, c.gae_lambda, c.ent_coef, c.learning_rate, c.n_options) == (0.99, 1.0, 0.0, 3e-4, 4)
+    assert dict(c.env_kwargs) == {"length": 20}
+    cp = setting_config("ppo", "cartpole")
+    assert (cp.n_envs, cp.n_steps, cp.n_epochs, cp.gamma, cp.gae_lambda, cp.learning_rate) == (8, 32, 20, 0.98, 0.8, 1e-3)
+    assert cp.anneal_lr and cp.anneal_clip
+    # hyperparameters are pytree leaves (sweepable), structure is static
+    leaves = jax.tree.leaves(c)
+    assert 0.99 in leaves and 3e-4 in leaves and 100_000 not in leaves
+    with pytest.raises(ConfigError, match="allowed"):
+        setting_config("soap", "pendulum")
+    with pytest.raises(ConfigError, match="allowed"):
+        setting_config("sac", "corridor-3")
+    with pytest.raises(ConfigError, match="divide"):
+        setting_config("ppo", "corridor-3", batch_size=48)
+
+
+def test_suite_options_are_validated():
+    assert training_config("soap", "corridor-10", {"total_steps": 6400}).total_steps == 6400
+    assert training_config("soap", "corridor-10", {"steps_scale": 0.5}).total_steps == 20_000
+    assert training_config("ppo", "cartpole", {}).total_steps == 100_000
+    with pytest.raises(ConfigError, match="allowed: total_steps"):
+        training_config("ppo", "cartpole", {"epochs": 3})
+    with pytest.raises(ConfigError, match="positive int"):
+        training_config("ppo", "cartpole", {"total_steps": -5})
