@@ -5,7 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SUITES ?= default
-PRESET ?= smoke
+# Empty: each suite's own bench_preset (see `jaxplan list`); e.g. PRESET=smoke for all.
+PRESET ?=
 
 .PHONY: install bench test clean
 
@@ -17,9 +18,9 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-# The default suites (those with `default = true`), at their smoke preset, into results/.
+# The default suites (those with `default = true`), each at its bench preset, into results/.
 bench: $(STAMP)
-	$(BIN)/jaxplan bench $(SUITES) --preset $(PRESET)
+	$(BIN)/jaxplan bench $(SUITES) $(if $(PRESET),--preset $(PRESET))
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
