@@ -192,16 +192,16 @@ def max_chain(qs: list[jax.Array]) -> jax.Array:
     return out
 
 
-def first_argmax(qs: list[jax.Array]) -> jax.Array:
-    """Index of the first maximising entry (ties -> lowest index), int8."""
+def first_argmax(qs: list[jax.Array], dtype=jnp.int8) -> jax.Array:
+    """Index of the first maximising entry (ties -> lowest index)."""
     if len(qs) > 127:
         raise ValueError("at most 127 actions")
     best = qs[0]
-    idx = jnp.zeros(best.shape, jnp.int8)
+    idx = jnp.zeros(best.shape, dtype)
     for a in range(1, len(qs)):
         take = qs[a] > best
         best = jnp.where(take, qs[a], best)
-        idx = jnp.where(take, jnp.int8(a), idx)
+        idx = jnp.where(take, jnp.asarray(a, dtype), idx)
     return idx
 
 
@@ -245,7 +245,16 @@ def _coefficient(prm: Params, spec: Spec, dtype) -> jax.Array:
 
 
 def _neighbours_stacked(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
-    """All N_a as one (A, O, H, W, B) array (zero rows without successor); padded V."""
+    """All N_a as one (A, O, H, W, B) array (zero rows without successor); padded V.
+
+    3D with shared kernels: one matrix product (A * O, O' * D) x (O' * D, H * W * B) over the
+    stacked shifted maps (XLA does not vectorise the 3D elementwise form of this update)."""
+    if spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1 and xp.ndim == 4:
+        A, O, P = spec.num_actions, spec.orientations, spec.sources
+        win = _windows(xp, spec)
+        m = (prm.motion[..., 0] * _successor_mask(spec, xp.dtype)[..., 0]).reshape(A * O, P * len(win))
+        S = jnp.stack(win, axis=1).reshape(P * len(win), -1)
+        return (m @ S).reshape(spec.map_shape)
     if spec.kind == "dense":
         win = _windows(xp, spec)
         m = prm.motion * _successor_mask(spec, xp.dtype)
@@ -372,8 +381,8 @@ def _motion_grad(gN: jax.Array, xp: jax.Array, prm: Params, spec: Spec) -> jax.A
         S = jnp.stack(win, axis=1)  # (O', D, H, W, B)
         return jnp.einsum("aohwb,pdhwb->aopdb", gN, S)
     n = spec.height * spec.width * spec.batch
-    S = jnp.stack([w[p] for p in range(P) for w in win], axis=-1).reshape(n, P * D)
-    dP = gN.reshape(A * O, n) @ S
+    S = jnp.stack(win, axis=1).reshape(P * D, n)  # (O' * D, H * W * B)
+    dP = jnp.einsum("xn,yn->xy", gN.reshape(A * O, n), S)
     return dP.reshape(A, O, P, D, 1)
 
 
@@ -390,11 +399,13 @@ def segment_length(steps: int) -> int:
     return max(1, int(math.ceil(math.sqrt(steps))))
 
 
-def _segments(iterations: int) -> tuple[int, int, int]:
-    """(rem, seg, full): backups 1..K as a first segment of ``rem`` (maybe 0) then
+def _segments(steps: int) -> tuple[int, int, int]:
+    """(rem, seg, full): ``steps`` backups as a first segment of ``rem`` (maybe 0) then
     ``full`` segments of ``seg`` backups each."""
-    seg = segment_length(iterations)
-    full, rem = divmod(iterations, seg)
+    if steps == 0:
+        return 0, 1, 0
+    seg = segment_length(steps)
+    full, rem = divmod(steps, seg)
     return rem, seg, full
 
 
@@ -404,35 +415,16 @@ def _initial_value(prm: Params, spec: Spec, v0: Optional[jax.Array]) -> jax.Arra
     return max_chain(_initial_q(prm, spec))
 
 
-def _interior(xp: jax.Array, spec: Spec) -> jax.Array:
-    ph, pw = spec.pad
-    return xp[..., ph : ph + spec.height, pw : pw + spec.width, :]
-
-
-def _padded_step(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
-    """One backup on a zero-padded V, returning the padded result (the loop carries the
-    padded map, so that no separate padding pass runs per backup)."""
-    return pad_value(max_chain(_q_list(xp, prm, spec)), spec)
-
-
 def _run(V: jax.Array, prm: Params, spec: Spec, length: int) -> jax.Array:
     """``length`` backups from V."""
     if length == 0:
         return V
-    step = lambda x, _: (_padded_step(x, prm, spec), None)
-    # unrolled twice: two buffers alternate, so the loop needs no copy per backup
-    xp = lax.scan(step, pad_value(V, spec), None, length=length, unroll=2)[0]
-    return _interior(xp, spec)
+    return lax.scan(lambda v, _: (value_step(v, prm, spec), None), V, None, length=length)[0]
 
 
 def _run_keeping_inputs(V: jax.Array, prm: Params, spec: Spec, length: int):
     """``length`` backups from V; also the stack of their inputs."""
-
-    def body(x, _):
-        return _padded_step(x, prm, spec), _interior(x, spec)
-
-    xp, inputs = lax.scan(body, pad_value(V, spec), None, length=length, unroll=2)
-    return _interior(xp, spec), inputs
+    return lax.scan(lambda v, _: (value_step(v, prm, spec), v), V, None, length=length)
 
 
 def _last_backup(V: jax.Array, prm: Params, spec: Spec):
@@ -444,24 +436,38 @@ def forward(
     prm: Params, v0: Optional[jax.Array], spec: Spec, iterations: int, memory: str,
     residuals: bool = True,
 ):
-    """(V_K, Q_K) and (with ``residuals``) what the backward pass needs."""
+    """(V_K, Q_K) and (with ``residuals``) what the backward pass needs.
+
+    Both memory strategies run the same loops: backups 1..K-1 in segments (a first one of
+    ``rem`` backups, then ``full`` of ``seg``), then the K-th from V_{K-1}. "store" keeps
+    the inputs of backups 1..K-1; "recompute" keeps the segments' first inputs and the
+    backward pass re-runs each segment with the very loop the store forward ran, so both
+    give the same numbers.
+    """
     V0 = _initial_value(prm, spec, v0)
     if iterations == 0:
         return (V0, jnp.stack(_initial_q(prm, spec))), None
+    keep = residuals and memory == "store"
+    rem, seg, full = _segments(iterations - 1)
+    V, first = V0, None
+    if rem:
+        V, first = _run_keeping_inputs(V, prm, spec, rem) if keep else (_run(V, prm, spec, rem), None)
+    rest = None
+    if full:
+
+        def segment(v, _):
+            if keep:
+                return _run_keeping_inputs(v, prm, spec, seg)
+            return _run(v, prm, spec, seg), v
+
+        V, rest = lax.scan(segment, V, None, length=full)
+    out = _last_backup(V, prm, spec)
     if not residuals:
-        return _last_backup(_run(V0, prm, spec, iterations - 1), prm, spec), None
-    if memory == "store":
-        V, Vs = _run_keeping_inputs(V0, prm, spec, iterations)
-        Q = jnp.stack(_q_list(pad_value(Vs[iterations - 1], spec), prm, spec))
-        return (V, Q), (Vs, None, None)
-    rem, seg, full = _segments(iterations)
-    V = _run(V0, prm, spec, rem)
-    starts = None
-    if full > 1:
-        V, starts = lax.scan(lambda v, _: (_run(v, prm, spec, seg), v), V, None, length=full - 1)
-    last_start = V
-    out = _last_backup(_run(V, prm, spec, seg - 1), prm, spec)
-    return out, (starts, last_start, V0)
+        return out, None
+    # store: (inputs of the first segment, inputs of the others (full, seg, ...), V_{K-1},
+    # Q_K); recompute: (None, first inputs of the other segments (full, ...), V_{K-1}, Q_K,
+    # V_0)
+    return out, (first, rest, V, out[1], V0 if memory == "recompute" else None)
 
 
 def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry, prm: Params, spec: Spec):
@@ -493,17 +499,40 @@ def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry, prm: Params, spe
     return lax.fori_loop(0, count, body, carry)
 
 
-def _segment_backward(Vs: jax.Array, carry, prm: Params, spec: Spec, gQ=None):
-    """All backups of one segment (inputs Vs), last first; with ``gQ`` the last backup of
-    the segment is the K-th, whose returned Q carries the cotangent gQ."""
-    idxs = first_argmax(_q_list(pad_value(Vs, spec), prm, spec))  # one batched pass
-    n = Vs.shape[0]
-    if gQ is None:
-        return _reverse(Vs, idxs, n, carry, prm, spec)
-    gV, *_ = carry
-    xp, idx = pad_value(Vs[n - 1], spec), idxs[n - 1]
-    onehot = _one_hot(idx, spec.num_actions)
-    dQ = gQ + jnp.where(onehot, gV[None], 0.0)
+def _segment_argmax(Vs: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """Argmax actions of all backups whose inputs are Vs (L, O', H, W, B), in one pass
+    (3D with shared kernels: N through one matrix product, as in ``_neighbours_stacked``)."""
+    xps = pad_value(Vs, spec)
+    if spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1:
+        A, O, P = spec.num_actions, spec.orientations, spec.sources
+        win = _windows(xps, spec)  # each (L, O', H, W, B)
+        L = Vs.shape[0]
+        m = (prm.motion[..., 0] * _successor_mask(spec, Vs.dtype)[..., 0]).reshape(A * O, P * len(win))
+        S = jnp.stack(win, axis=2).reshape(L, P * len(win), -1)
+        N = jnp.einsum("xy,lyn->lxn", m, S).reshape((L,) + spec.map_shape)
+        qs = []
+        for a in range(A):
+            coef = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
+            q = prm.reward[a] + coef * N[:, a] if spec.has_successor(a) else jnp.broadcast_to(prm.reward[a], N[:, a].shape)
+            if prm.legal is not None:
+                q = jnp.where(prm.legal[a], q, -jnp.inf)
+            qs.append(q)
+        return first_argmax(qs)
+    return first_argmax(_q_list(xps, prm, spec))
+
+
+def _segment_backward(Vs: jax.Array, carry, prm: Params, spec: Spec):
+    """All backups of one segment (inputs Vs), last first."""
+    idxs = _segment_argmax(Vs, prm, spec)
+    return _reverse(Vs, idxs, Vs.shape[0], carry, prm, spec)
+
+
+def _last_backup_grads(V: jax.Array, Q: jax.Array, gV, gQ, prm: Params, spec: Spec):
+    """The K-th backup (input V, output Q), whose returned Q carries the cotangent gQ:
+    dQ = gQ + onehot * dV_K. Returns the carry of the reverse loop over the others."""
+    xp = pad_value(V, spec)
+    idx = first_argmax(list(Q))  # from the stored Q: cheap to recompute where it is read
+    dQ = gQ + jnp.where(_one_hot(idx, spec.num_actions), gV[None], 0.0)
     if prm.legal is not None:
         dQ = jnp.where(prm.legal, dQ, 0.0)
     accR = dQ
@@ -514,8 +543,7 @@ def _segment_backward(Vs: jax.Array, carry, prm: Params, spec: Spec, gQ=None):
         pending = (gN, xp)
         shape = jax.eval_shape(lambda: _motion_grad(gN, xp, prm, spec))
         accP = jnp.zeros(shape.shape, shape.dtype)
-    carry = (_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
-    return _reverse(Vs, idxs, n - 1, carry, prm, spec)
+    return (_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
 
 
 def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residuals, cotangents):
@@ -534,25 +562,23 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
             dQ = jnp.where(prm.legal, dQ, 0.0)
         accR, accG, accP = dQ, jnp.zeros(spec.map_shape, dtype), None
     else:
-        carry = (gV, None, None, None, None)
-        if memory == "store":
-            Vs, _, _ = residuals
-            carry = _segment_backward(Vs, carry, prm, spec, gQ)
-        else:
-            starts, last_start, V0 = residuals
-            rem, seg, full = _segments(iterations)
-            _, Vs = _run_keeping_inputs(last_start, prm, spec, seg)
-            carry = _segment_backward(Vs, carry, prm, spec, gQ)
-            if full > 1:
+        first, rest, V_last, Q_last, V0 = residuals
+        carry = _last_backup_grads(V_last, Q_last, gV, gQ, prm, spec)
+        rem, seg, full = _segments(iterations - 1)
+        if full:
+            if memory == "store":
+                segment = lambda carry, Vs: (_segment_backward(Vs, carry, prm, spec), None)
+            else:
 
                 def segment(carry, start):
                     _, Vs = _run_keeping_inputs(start, prm, spec, seg)
                     return _segment_backward(Vs, carry, prm, spec), None
 
-                carry = lax.scan(segment, carry, starts, reverse=True)[0]
-            if rem:
-                _, Vs = _run_keeping_inputs(V0, prm, spec, rem)
-                carry = _segment_backward(Vs, carry, prm, spec)
+            carry = lax.scan(segment, carry, rest, reverse=True)[0]
+        if rem:
+            if memory == "recompute":
+                _, first = _run_keeping_inputs(V0, prm, spec, rem)
+            carry = _segment_backward(first, carry, prm, spec)
         gV, accR, accG, accP, pending = carry
         if pending is not None:
             accP = accP + _motion_grad(*pending, prm, spec)
