@@ -1,0 +1,129 @@
+"""Imitation losses of the differentiable planners (thesis sec. "Training", planners.md).
+
+A training sample is one time step t of one expert episode: the map as observed at t, and
+the episode's poses and expert actions (padded to a common length T). With CE the softmax
+cross-entropy,
+
+- L_Q, standard: mean over the batch of CE(scores[:, pose_t], a_t).
+- L_Q, trajectory-reweighted: (1 / B) sum_b sum_{j <= t_b} beta^(t_b - j)
+  CE(scores_b[:, pose_j], a_j): the past poses of the episode are extra samples under the
+  map observed at t, geometrically down-weighted with their age (the reference code's
+  form; the thesis writes the weight as beta^(|T| - t), the distance to the target along
+  the expert path, which the same extra samples turn into this form per sample).
+- L_A (CALVIN): the same cross-entropy, on the availability logits before the threshold.
+- L_P (CALVIN): CE of the motion logits 10 W[a_j] (2D: over the kh x kw offsets; embodied:
+  of W[a_j, o_j] jointly over (o', offset)) against the observed offset pose_{j+1} - pose_j,
+  over all transitions of the episode (done stays in place); offsets outside the kernel are
+  masked. Mean over the episode's transitions, then over the batch.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxplan.planners.models import Plan, scores_at
+
+LOSS_TERMS = ("lq", "lp", "la")
+
+
+@struct.dataclass
+class Batch:
+    """A batch of time-step samples.
+
+    maps: (B, H, W, C) float, the observation map at the sample's time.
+    poses: (B, T, P) int, the episode's poses (P = 2: (r, c); P = 3: (o, r, c)).
+    actions: (B, T) int, the expert actions (the last valid one is done).
+    time: (B,) int, the sample's time step t.
+    length: (B,) int, the number of valid steps (actions) of the episode.
+    """
+
+    maps: jax.Array
+    poses: jax.Array
+    actions: jax.Array
+    time: jax.Array
+    length: jax.Array
+
+
+def cross_entropy(logits: jax.Array, label: jax.Array) -> jax.Array:
+    """-log softmax(logits)[label] over the last axis."""
+    return -jnp.take_along_axis(jax.nn.log_softmax(logits, axis=-1), label[..., None], axis=-1)[..., 0]
+
+
+def history_weights(time: jax.Array, num_steps: int, reweighted: bool, beta: float) -> jax.Array:
+    """(B, T) weights of the episode's poses j for samples at ``time``: beta^(t - j) for
+    j <= t when reweighted, else 1 at j = t only."""
+    j = jnp.arange(num_steps)[None, :]
+    t = time[:, None]
+    if not reweighted:
+        return (j == t).astype(jnp.float32)
+    age = (t - j).astype(jnp.float32)
+    return jnp.where(j <= t, jnp.power(jnp.float32(beta), jnp.maximum(age, 0.0)), 0.0)
+
+
+def _scores_at_poses(scores: jax.Array, poses: jax.Array) -> jax.Array:
+    """scores (B, A, ...) at every pose (B, T, P) -> (B, T, A)."""
+    return jax.vmap(lambda s, ps: jax.vmap(lambda p: scores_at(s, p))(ps))(scores, poses)
+
+
+def motion_targets(poses: jax.Array, actions: jax.Array, done_action: int, kernel_size: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per transition: the (orientation-and-)offset class the motion kernel should predict,
+    the orientation it is conditioned on (embodied; zeros in 2D), and a mask of offsets that
+    fit in the kernel. poses (B, T, P), actions (B, T) -> three (B, T) arrays."""
+    nxt = jnp.concatenate([poses[:, 1:], poses[:, -1:]], axis=1)
+    nxt = jnp.where((actions == done_action)[..., None], poses, nxt)
+    delta = nxt[..., -2:] - poses[..., -2:]
+    half = kernel_size // 2
+    inside = jnp.all(jnp.abs(delta) <= half, axis=-1)
+    cls = (jnp.clip(delta[..., 0], -half, half) + half) * kernel_size + jnp.clip(delta[..., 1], -half, half) + half
+    if poses.shape[-1] == 3:
+        cls = nxt[..., 0] * kernel_size * kernel_size + cls
+        orientation = poses[..., 0]
+    else:
+        orientation = jnp.zeros_like(cls)
+    return cls, orientation, inside
+
+
+def planner_loss(
+    plan: Plan,
+    batch: Batch,
+    reweighted: bool,
+    beta: float,
+    done_action: int,
+    terms: Sequence[str] = LOSS_TERMS,
+    kernel_size: int = 3,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_Q (+ L_A + L_P where the model has them and ``terms`` asks for them); see module
+    docstring. Returns (total, {"loss", "lq", "la", "lp", "accuracy"})."""
+    B, T = batch.actions.shape
+    valid = jnp.arange(T)[None, :] < batch.length[:, None]
+    actions = jnp.where(valid, batch.actions, 0)
+    poses = jnp.where(valid[..., None], batch.poses, 0)
+    w = history_weights(batch.time, T, reweighted, beta) * valid
+
+    q = _scores_at_poses(plan.scores, poses)  # (B, T, A)
+    lq = (w * cross_entropy(q, actions)).sum() / B
+    now = jnp.clip(batch.time, 0, T - 1)
+    q_now = jnp.take_along_axis(q, now[:, None, None], axis=1)[:, 0]
+    a_now = jnp.take_along_axis(actions, now[:, None], axis=1)[:, 0]
+    accuracy = jnp.mean((jnp.argmax(q_now, -1) == a_now).astype(jnp.float32))
+
+    zero = jnp.zeros((), jnp.float32)
+    la = lp = zero
+    if plan.availability_logits is not None and "la" in terms:
+        logits = _scores_at_poses(plan.availability_logits, poses)
+        la = (w * cross_entropy(logits, actions)).sum() / B
+    if plan.motion_logits is not None and "lp" in terms:
+        cls, orientation, inside = motion_targets(poses, actions, done_action, kernel_size)
+        if plan.motion_logits.ndim == 3:  # (A, O, O*k*k)
+            logits = plan.motion_logits[actions, orientation]
+        else:
+            logits = plan.motion_logits[actions]
+        mask = (valid & inside).astype(jnp.float32)
+        per_episode = (mask * cross_entropy(logits, cls)).sum(1) / jnp.maximum(mask.sum(1), 1.0)
+        lp = per_episode.mean()
+    total = (lq if "lq" in terms else zero) + la + lp
+    return total, {"loss": total, "lq": lq, "la": la, "lp": lp, "accuracy": accuracy}

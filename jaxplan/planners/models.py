@@ -1,0 +1,327 @@
+"""Differentiable planners on grids: VIN, GPPN and CALVIN, in 2D and embodied forms.
+
+Every model maps a batch of observation maps ``(B, H, W, C)`` (channels last, as
+``envs.navigation`` returns them) to a :class:`Plan`: action scores at every state, shape
+``(B, A, H, W)`` in 2D or ``(B, A, O, H, W)`` embodied (``O = 8`` orientations, states
+``(o, row, col)``), read out at the agent's pose and trained with a cross-entropy against the
+expert action. Hyper-parameters follow planners.md (the reference implementations) and the
+thesis, chapter "Towards real-world navigation with deep differentiable planners".
+
+Iteration count convention (planners.md, "Ambiguities"): ``iterations = K`` means K
+backups after the initial evaluation (Q_0 from the reward alone), i.e. K + 1 evaluations of
+Q, as in the CALVIN reference code, for all three planners.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs import grid
+from jaxplan.kernels import grid_value_iteration_batched
+
+
+@struct.dataclass
+class Plan:
+    """What a planner computes for a batch of maps.
+
+    scores: (B, A, H, W) / (B, A, O, H, W), the action scores the policy acts on (Q for
+      CALVIN, the policy layer's logits for VIN and GPPN).
+    value: (B, H, W) / (B, O, H, W), the value map after the last iteration (VIN, CALVIN;
+      zeros for GPPN, which has none); the warm start of the next rollout step.
+    reward: (B, H, W) / (B, O, H, W), a reward map for figures (VIN: the predicted reward,
+      broadcast over orientations; CALVIN: max_a R(s, a); GPPN: zeros).
+    availability_logits: CALVIN only, (B, A, H, W) / (B, A, O, H, W), the logits of A
+      before the threshold (trained by L_A); None otherwise.
+    motion_logits: CALVIN only, the logits of the motion kernel flattened over the offsets
+      it is a distribution over: (A, kh*kw) in 2D, (A, O, O*kh*kw) embodied; None otherwise.
+    """
+
+    scores: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    availability_logits: Optional[jax.Array] = None
+    motion_logits: Optional[jax.Array] = None
+
+
+def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """'SAME' (zero padded) cross-correlation, x (B, H, W, C), kernel (kh, kw, C, F):
+    y[b, r, c] = sum_{i, j} x[b, r + i - kh//2, c + j - kw//2] @ kernel[i, j].
+
+    Up to 5x5 kernels it is written as a sum of shifted slices times small matrices, which
+    XLA on CPU runs and differentiates several times faster than its generic convolution at
+    the tiny channel counts of the planning loops (measured: VIN's backward pass); larger
+    kernels (GPPN's 9x9) use ``lax.conv_general_dilated``, faster there.
+    """
+    kh, kw, C, _ = kernel.shape
+    if kh * kw > 25:
+        return jax.lax.conv_general_dilated(
+            x, kernel, window_strides=(1, 1), padding="SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    B, H, W, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)))
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            window = xp[:, i : i + H, j : j + W, :]
+            term = window * kernel[i, j, 0] if C == 1 else window @ kernel[i, j]
+            out = term if out is None else out + term
+    return out
+
+
+def conv2d_batch_last(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The zero-padded cross-correlation of ``conv2d`` in the batch-last layout:
+    x (C, H, W, B), kernel (kh, kw, C, F) -> (F, H, W, B)."""
+    kh, kw, C, F = kernel.shape
+    _, H, W, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)))
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            window = xp[:, i : i + H, j : j + W, :]
+            if C == 1:
+                term = kernel[i, j, 0][:, None, None, None] * window
+            else:
+                term = jnp.einsum("cf,chwb->fhwb", kernel[i, j], window)
+            out = term if out is None else out + term
+    return out
+
+
+def _initial_value(default: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array]) -> jax.Array:
+    """V_0: ``default`` (cold start), or ``v0`` where ``warm`` (per sample) is true."""
+    if v0 is None:
+        return default
+    if warm is None:
+        return v0.astype(default.dtype)
+    w = jnp.reshape(jnp.asarray(warm, bool), (-1,) + (1,) * (default.ndim - 1))
+    return jnp.where(w, v0.astype(default.dtype), default)
+
+
+class CALVIN(nn.Module):
+    """CALVIN (thesis sec. "Collision Avoidance Long-term Value Iteration Network").
+
+    Availability: Conv3x3(C -> hidden) -> ReLU -> Conv1x1(hidden -> (A + 1) * O'), O' = 1 in
+    2D, 8 embodied; A(s, a) = sigmoid(logit_a(s) - logit_threshold(s)).
+    Motion: P = softmax(10 W) over the kh x kw offsets (2D, W of shape (A, kh, kw)) or jointly
+    over (o', offset) for each (a, o) (embodied, W of shape (A, O, O, kh, kw)).
+    Reward (eq. reward_function): R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
+    Backup (eq. proposed_update): Q = R + gamma * A * N, N = P (*) V (zero padding), N_done = 0,
+    V = max_a Q, computed by the shared kernel ``jaxplan.kernels.grid_value_iteration_batched``
+    (its batch-last entry point; Q_0 = R, V_0 = max_a R or a warm start, then K backups).
+    """
+
+    num_actions: int
+    terminal_action: int
+    iterations: int
+    num_orientations: int = 1  # 1: 2D (states = cells); 8: embodied (o, row, col)
+    hidden: int = 150
+    gamma: float = 0.99
+    motion_size: int = 3
+    motion_temperature: float = 10.0
+
+    @property
+    def embodied(self) -> bool:
+        return self.num_orientations > 1
+
+    def motion(self) -> tuple[jax.Array, jax.Array]:
+        """(motion logits, P) with the shapes of the class docstring (logits flattened)."""
+        A, O, k = self.num_actions, self.num_orientations, self.motion_size
+        if self.embodied:
+            w = self.param("motion_weights", nn.initializers.normal(1.0), (A, O, O, k, k))
+            logits = self.motion_temperature * w.reshape(A, O, O * k * k)
+            P = jax.nn.softmax(logits, axis=-1).reshape(A, O, O, k, k)
+        else:
+            w = self.param("motion_weights", nn.initializers.normal(1.0), (A, k, k))
+            logits = self.motion_temperature * w.reshape(A, k * k)
+            P = jax.nn.softmax(logits, axis=-1).reshape(A, k, k)
+        return logits, P
+
+    @nn.compact
+    def __call__(
+        self,
+        maps: jax.Array,
+        v0: Optional[jax.Array] = None,
+        warm: Optional[jax.Array] = None,
+        iterations: Optional[int] = None,
+    ) -> Plan:
+        A, O = self.num_actions, self.num_orientations
+        B, H, W, _ = maps.shape
+        h = nn.relu(nn.Conv(self.hidden, (3, 3), padding="SAME", name="availability_hidden")(maps))
+        out = nn.Conv((A + 1) * O, (1, 1), name="availability_logits")(h)  # (B, H, W, (A+1)*O)
+        # The value iteration runs batch-last, (A, O, H, W, B): the kernel's fast layout.
+        out = out.reshape(B, H, W, A + 1, O).transpose(3, 4, 1, 2, 0)  # (A+1, O, H, W, B)
+        avail_logits = out[:A]
+        available = jax.nn.sigmoid(avail_logits - out[A:])
+        motion_logits, P = self.motion()
+        r = self.param("motion_reward", nn.initializers.zeros, P.shape)
+        r_fail = self.param("fail_reward", nn.initializers.zeros, ())
+        if not self.embodied:
+            avail_logits, available = avail_logits[:, 0], available[:, 0]  # (A, H, W, B)
+            expected = (P * r).sum(axis=(-2, -1))[:, None, None, None]  # (A, 1, 1, 1)
+        else:
+            expected = (P * r).sum(axis=(-3, -2, -1))[:, :, None, None, None]  # (A, O, 1, 1, 1)
+        R = available * expected - (1.0 - available) * jax.nn.softplus(r_fail)
+        batch_first = lambda x: jnp.moveaxis(x, -1, 0)
+        batch_last = lambda x: jnp.moveaxis(x, 0, -1)
+        V_init = _initial_value(batch_first(R.max(axis=0)), v0, warm)
+        K = self.iterations if iterations is None else iterations
+        V, Q = grid_value_iteration_batched(P, available, R, self.gamma, iterations=K,
+                                            terminal_action=self.terminal_action, v0=batch_last(V_init))
+        return Plan(scores=batch_first(Q), value=batch_first(V), reward=batch_first(R.max(axis=0)),
+                    availability_logits=batch_first(avail_logits), motion_logits=motion_logits)
+
+
+class VIN(nn.Module):
+    """Value Iteration Network (Tamar et al. 2016; thesis eq. calvin/background/vin).
+
+    Reward: Conv3x3(C -> hidden) -> Conv1x1(hidden -> 1) (no ReLU, as in the CALVIN
+    repository's VIN). Q = conv_r(R) + gamma * conv_v(V) with Conv3x3 filters to l_q = 40
+    channels, V = max over the l_q channels; Q_0 = conv_r(R), then K iterations; a 1x1
+    policy layer l_q -> A gives the action scores at every state.
+    Embodied: V has one channel per orientation and Q has l_q x O channels (a 3D
+    convolution of kernel (O, 3, 3) over the full orientation axis is a 2D convolution with
+    O input channels); V(o) = max over the l_q channels of orientation o; the policy layer
+    l_q -> A is shared over orientations.
+    """
+
+    num_actions: int
+    iterations: int
+    num_orientations: int = 1
+    hidden: int = 150
+    q_channels: int = 40
+    gamma: float = 0.99
+
+    @nn.compact
+    def __call__(
+        self,
+        maps: jax.Array,
+        v0: Optional[jax.Array] = None,
+        warm: Optional[jax.Array] = None,
+        iterations: Optional[int] = None,
+    ) -> Plan:
+        A, O, L = self.num_actions, self.num_orientations, self.q_channels
+        B, H, W, _ = maps.shape
+        h = nn.Conv(self.hidden, (3, 3), padding="SAME", name="reward_hidden")(maps)
+        reward = nn.Conv(1, (1, 1), name="reward")(h)  # (B, H, W, 1)
+        init = nn.initializers.lecun_normal()
+        w_r = self.param("q_reward_kernel", init, (3, 3, 1, L * O))
+        w_v = self.param("q_value_kernel", init, (3, 3, O, L * O))
+        # The iterations run batch-last: V (O, H, W, B), Q (O, L, H, W, B) (fast on CPU).
+        to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
+        q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r))
+
+        def backup(v, _):
+            q = q_reward + self.gamma * to_q(conv2d_batch_last(v, w_v))
+            return q.max(axis=1), None
+
+        default = q_reward.max(axis=1)  # (O, H, W, B)
+        if v0 is not None:
+            v0 = v0.reshape(B, O, H, W).transpose(1, 2, 3, 0).astype(default.dtype)
+            V = v0 if warm is None else jnp.where(jnp.asarray(warm, bool), v0, default)
+        else:
+            V = default
+        K = self.iterations if iterations is None else iterations
+        if K > 0:
+            V, _ = jax.lax.scan(backup, V, None, length=K - 1)
+            q = q_reward + self.gamma * to_q(conv2d_batch_last(V, w_v))
+        else:
+            q = q_reward
+        value = q.max(axis=1).transpose(3, 0, 1, 2)  # (B, O, H, W)
+        scores = nn.Dense(A, name="policy")(q.transpose(4, 2, 3, 0, 1))  # (B, H, W, O, A)
+        scores = scores.transpose(0, 4, 3, 1, 2)  # (B, A, O, H, W)
+        reward_map = jnp.broadcast_to(reward[..., 0][:, None], (B, O, H, W))
+        if O == 1:
+            scores, value, reward_map = scores[:, :, 0], value[:, 0], reward_map[:, 0]
+        return Plan(scores=scores, value=value, reward=reward_map)
+
+
+class GPPN(nn.Module):
+    """Gated Path Planning Network (Lee et al. 2018), planners.md "GPPN".
+
+    h = Conv3x3(C -> hidden); h_0, c_0 = two separate Conv3x3(hidden -> hidden) of h. Then
+    K - 1 steps of x = ConvFxF(h -> 1), (h, c) = LSTMCell(x, (h, c)) with one LSTM cell of
+    ``hidden`` units shared by every grid cell. Scores: Conv1x1(hidden -> A * O). No value,
+    no max: the plan cannot be warm-started (``v0`` is ignored).
+    """
+
+    num_actions: int
+    iterations: int = 20
+    num_orientations: int = 1
+    hidden: int = 150
+    kernel_size: int = 9
+
+    @nn.compact
+    def __call__(
+        self,
+        maps: jax.Array,
+        v0: Optional[jax.Array] = None,
+        warm: Optional[jax.Array] = None,
+        iterations: Optional[int] = None,
+    ) -> Plan:
+        del v0, warm
+        A, O, D, F = self.num_actions, self.num_orientations, self.hidden, self.kernel_size
+        B, H, W, _ = maps.shape
+        x = nn.Conv(D, (3, 3), padding="SAME", name="embed")(maps)
+        h = nn.Conv(D, (3, 3), padding="SAME", name="h0")(x).reshape(B * H * W, D)
+        c = nn.Conv(D, (3, 3), padding="SAME", name="c0")(x).reshape(B * H * W, D)
+        lecun = nn.initializers.lecun_normal()
+        w_in = self.param("input_kernel", lecun, (F, F, D, 1))
+        b_in = self.param("input_bias", nn.initializers.zeros, (1,))
+        w_x = self.param("lstm_input", lecun, (1, 4 * D))
+        w_h = self.param("lstm_hidden", nn.initializers.orthogonal(), (D, 4 * D))
+        b = self.param("lstm_bias", nn.initializers.zeros, (4 * D,))
+
+        def lstm_step(carry, _):
+            """x = conv(h); gates i, f, g, o = [x, h] W + b; c' = f c + i g; h' = o tanh(c')."""
+            h, c = carry
+            xin = conv2d(h.reshape(B, H, W, D), w_in).reshape(B * H * W, 1) + b_in
+            gates = xin @ w_x + h @ w_h + b
+            i, f, g, o = jnp.split(gates, 4, axis=-1)
+            c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+            h = jax.nn.sigmoid(o) * jnp.tanh(c)
+            return (h, c), None
+
+        K = self.iterations if iterations is None else iterations
+        (h, c), _ = jax.lax.scan(lstm_step, (h, c), None, length=max(K - 1, 0))
+        scores = nn.Conv(A * O, (1, 1), name="policy")(h.reshape(B, H, W, D))
+        scores = scores.reshape(B, H, W, A, O).transpose(0, 3, 4, 1, 2)  # (B, A, O, H, W)
+        zeros = jnp.zeros((B, O, H, W), scores.dtype)
+        if O == 1:
+            scores, zeros = scores[:, :, 0], zeros[:, 0]
+        return Plan(scores=scores, value=zeros, reward=zeros)
+
+
+ALGORITHMS = ("vin", "gppn", "calvin")
+
+
+def make_model(
+    algorithm: str,
+    embodied: bool,
+    iterations: int,
+    hidden: int = 150,
+    vin_q_channels: int = 40,
+    gppn_kernel: int = 9,
+    gamma: float = 0.99,
+) -> nn.Module:
+    """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4)."""
+    A = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
+    O = grid.NUM_ORIENTATIONS if embodied else 1
+    if algorithm == "calvin":
+        done = grid.EMBODIED_DONE if embodied else grid.DONE
+        return CALVIN(num_actions=A, terminal_action=done, iterations=iterations, num_orientations=O, hidden=hidden, gamma=gamma)
+    if algorithm == "vin":
+        return VIN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, q_channels=vin_q_channels, gamma=gamma)
+    if algorithm == "gppn":
+        return GPPN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, kernel_size=gppn_kernel)
+    raise ValueError(f"unknown planner {algorithm!r}; allowed: {', '.join(ALGORITHMS)}")
+
+
+def scores_at(scores: jax.Array, pose: jax.Array) -> jax.Array:
+    """Action scores (A,) at one pose: scores (A, H, W) with pose (r, c), or (A, O, H, W)
+    with pose (o, r, c)."""
+    if scores.ndim == 3:
+        return scores[:, pose[0], pose[1]]
+    return scores[:, pose[0], pose[1], pose[2]]

@@ -1,0 +1,327 @@
+"""Benchmark suites calvin-2d, calvin-ablation and calvin-collisions (jaxplan.runner.api).
+
+One configuration = (planner, setting, variant) trained for all seeds at once:
+
+- planner: ``vin``, ``gppn``, ``calvin``; setting: ``fully-observable``,
+  ``partially-observable``, ``embodied`` (``envs.navigation`` modes);
+- variant: ``standard`` / ``reweighted`` (the loss), or for CALVIN's loss ablation
+  ``lq+lp+la``, ``lq+lp``, ``lq+la`` (the loss terms kept, with the reweighted loss, as in
+  the thesis' ablation table whose full-loss number is the reweighted one).
+
+Data: ``train_mazes`` training and ``val_mazes`` validation mazes with one expert path each
+(``envs.datasets.load_or_make_dataset``, cached in the run's cache folder), ``test_mazes``
+fresh tasks (``envs.datasets.sample_tasks``) for the rollouts; all from ``data_seed`` and
+shared by the seeds, which vary the initialisation and the sample order.
+
+Seeds run as one vmapped program per epoch; after every epoch the stacked training state is
+saved under ``cache_dir/checkpoints/planners`` (keyed by configuration and seeds), so a
+killed run resumes at its last finished epoch; the file is deleted once the configuration
+is done. (The seeds are vmapped here rather than through ``ctx.run_seeds``, so that the
+state can be saved between epochs; they are not sharded over several devices.)
+
+Metrics per seed: ``success`` and ``spl`` (fractions), ``collision_share`` (fully
+observable only, else None), ``val_loss`` and ``best_epoch`` (1-based) of the selected
+parameters, and the measured wall seconds, for all seeds together (so equal across seeds),
+per training epoch (``epoch_seconds``: the updates, the validation loss and any curve
+rollouts) and per ``rollout_batch`` test episodes (``rollout_batch_seconds``: the test
+rollouts' time over ceil(test_mazes / rollout_batch)).
+
+Options (``[presets.NAME.options]``; sub-tables named after a setting, then a planner, then
+``[PLANNER.SETTING]``, override them in that order):
+train_mazes, val_mazes, test_mazes, curve_mazes (rollouts after every epoch for the training
+curve, 0 for none), epochs, batch_size, hidden, iterations, learning_rate, rollout_batch,
+max_steps, data_seed, gppn_kernel, vin_q_channels, maze_cells (7: 15x15 grids), min_moves (15).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import datasets
+from envs.maze import embodied_expert_trajectory, expert_trajectory
+from envs.navigation import FULLY_OBSERVABLE, MODES
+from jaxplan.errors import ConfigError
+from jaxplan.planners import training as tr
+from jaxplan.planners.data import Samples, make_samples
+from jaxplan.planners.models import ALGORITHMS as _ALGORITHMS
+from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+
+ALGORITHMS = _ALGORITHMS
+SETTINGS = MODES
+LOSS_VARIANTS = {"standard": ("standard", ("lq", "lp", "la")), "reweighted": ("reweighted", ("lq", "lp", "la")),
+                 "lq+lp+la": ("reweighted", ("lq", "lp", "la")), "lq+lp": ("reweighted", ("lq", "lp")),
+                 "lq+la": ("reweighted", ("lq", "la"))}
+VARIANTS = tuple(LOSS_VARIANTS)
+
+CHECKPOINT_VERSION = 1
+DATA_OPTIONS = {"train_mazes": 4000, "val_mazes": 1000, "test_mazes": 1000, "curve_mazes": 0, "data_seed": 0,
+                "maze_cells": 7, "min_moves": 15}
+CONFIG_OPTIONS = ("epochs", "batch_size", "hidden", "iterations", "learning_rate", "rollout_batch", "max_steps",
+                  "gppn_kernel", "vin_q_channels")
+_INT_OPTIONS = {"epochs", "batch_size", "hidden", "iterations", "rollout_batch", "max_steps", "gppn_kernel",
+                "vin_q_channels", *DATA_OPTIONS}
+
+
+def _options_for(cfg: Configuration) -> dict[str, Any]:
+    """The preset options, then the setting's sub-table, then the planner's sub-table
+    applied over them; names and values checked."""
+    merged: dict[str, Any] = {}
+    for k, v in cfg.options.items():
+        if isinstance(v, Mapping):
+            if k not in ALGORITHMS and k not in SETTINGS:
+                raise ConfigError(f"{cfg.suite}: option table [{k}] must be named after a planner or a setting "
+                                  f"({', '.join(ALGORITHMS + SETTINGS)})")
+            continue
+        merged[k] = v
+    merged.update(cfg.options.get(cfg.setting, {}))
+    planner = dict(cfg.options.get(cfg.algorithm, {}))
+    for k, v in list(planner.items()):
+        if isinstance(v, Mapping):
+            if k not in SETTINGS:
+                raise ConfigError(f"{cfg.suite}: option table [{cfg.algorithm}.{k}] must be named after a setting "
+                                  f"({', '.join(SETTINGS)})")
+            del planner[k]
+    merged.update(planner)
+    merged.update(cfg.options.get(cfg.algorithm, {}).get(cfg.setting, {}))
+    allowed = set(DATA_OPTIONS) | set(CONFIG_OPTIONS)
+    for k, v in merged.items():
+        if k not in allowed:
+            raise ConfigError(f"{cfg.suite}: unknown option {k!r}; allowed: {', '.join(sorted(allowed))}")
+        if k in _INT_OPTIONS and (isinstance(v, bool) or not isinstance(v, int) or v < (0 if k in ("curve_mazes", "data_seed") else 1)):
+            raise ConfigError(f"{cfg.suite}: option {k} must be a {'non-negative' if k in ('curve_mazes', 'data_seed') else 'positive'} integer, got {v!r}")
+        if k == "learning_rate" and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
+            raise ConfigError(f"{cfg.suite}: option learning_rate must be a positive number, got {v!r}")
+    return merged
+
+
+def planner_config(cfg: Configuration) -> tuple[tr.PlannerConfig, dict[str, int]]:
+    """(PlannerConfig, data sizes) of a configuration."""
+    if cfg.algorithm not in ALGORITHMS or cfg.setting not in SETTINGS or cfg.variant not in VARIANTS:
+        raise ConfigError(f"{cfg.label}: unknown configuration; planners {ALGORITHMS}, settings {SETTINGS}, variants {VARIANTS}")
+    if cfg.variant in ("lq+lp+la", "lq+lp", "lq+la") and cfg.algorithm != "calvin":
+        raise ConfigError(f"{cfg.label}: the loss-term variants apply to calvin only (vin and gppn have only L_Q)")
+    opts = _options_for(cfg)
+    loss, terms = LOSS_VARIANTS[cfg.variant]
+    fields = {k: opts[k] for k in CONFIG_OPTIONS if k in opts}
+    if "learning_rate" in fields:
+        fields["learning_rate"] = float(fields["learning_rate"])
+    config = tr.PlannerConfig(algorithm=cfg.algorithm, setting=cfg.setting, loss=loss, loss_terms=terms, **fields).resolved()
+    data = {k: int(opts.get(k, d)) for k, d in DATA_OPTIONS.items()}
+    return config, data
+
+
+# ------------------------------------------------------------------------------ data
+
+
+def load_data(config: tr.PlannerConfig, data: Mapping[str, int], cache_dir: Path) -> tuple[Samples, Samples, Any, Any]:
+    """Training and validation samples, test levels and curve levels (or None)."""
+    embodied = config.embodied
+    env = config.env()
+    seed = data["data_seed"]
+    cache = Path(cache_dir) / "datasets"
+    size = dict(height_cells=data["maze_cells"], width_cells=data["maze_cells"], min_moves=data["min_moves"], embodied=embodied)
+    train_set = datasets.load_or_make_dataset(3 * seed, data["train_mazes"], cache_dir=cache, **size)
+    val_set = datasets.load_or_make_dataset(3 * seed + 1, data["val_mazes"], cache_dir=cache, **size)
+    test_key, curve_key = jax.random.split(jax.random.key(3 * seed + 2))
+    test = datasets.sample_tasks(test_key, data["test_mazes"], **size)
+    curve = datasets.sample_tasks(curve_key, data["curve_mazes"], **size) if data["curve_mazes"] else None
+    as_levels = lambda t: None if t is None else (t.walls, t.start, t.target)
+    return make_samples(env, train_set), make_samples(env, val_set), as_levels(test), as_levels(curve)
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def checkpoint_path(cache_dir: Path, config: tr.PlannerConfig, data: Mapping[str, int], seeds: tuple[int, ...]) -> Path:
+    key = json.dumps({"version": CHECKPOINT_VERSION, "config": dataclasses.asdict(config), "data": dict(data),
+                      "seeds": list(seeds), "datasets": datasets.FORMAT_VERSION}, sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:20]
+    return Path(cache_dir) / "checkpoints" / "planners" / f"{config.algorithm}-{config.setting}-{digest}.npz"
+
+
+def save_checkpoint(path: Path, state: tr.TrainState, history: list[dict[str, list[float]]]) -> None:
+    """The stacked state's leaves and the per-epoch history, written atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, history=np.array(json.dumps(history)), **{f"leaf{i}": x for i, x in enumerate(leaves)})
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState, list[dict[str, list[float]]]] | None:
+    """The saved state (shaped like ``template``) and history, or None if absent/unusable."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            leaves, treedef = jax.tree_util.tree_flatten(template)
+            loaded = [f[f"leaf{i}"] for i in range(len(leaves))]
+            history = json.loads(str(f["history"]))
+    except (OSError, ValueError, KeyError):
+        return None
+    if any(a.shape != np.shape(b) for a, b in zip(loaded, leaves)):
+        return None
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in loaded]), history
+
+
+# ------------------------------------------------------------------------------ running
+
+
+def _timed_compile(fn, *args):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def seed_keys(seeds: tuple[int, ...]) -> jax.Array:
+    """Raw key data (n, 2) of PRNGKey(seed) per seed (as the runner's run_seeds)."""
+    return jnp.stack([jax.random.key_data(jax.random.key(int(s))) for s in seeds])
+
+
+def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
+    config, data = planner_config(cfg)
+    t0 = time.perf_counter()
+    train_samples, val_samples, test_levels, curve_levels = load_data(config, data, Path(ctx.cache_dir))
+    ctx.progress(f"data: {train_samples.num_samples} training / {val_samples.num_samples} validation samples, "
+                 f"{data['test_mazes']} test mazes ({time.perf_counter() - t0:.1f}s)")
+
+    seeds = tuple(cfg.seeds)
+    raw_keys = seed_keys(seeds)
+    init = jax.jit(jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config, train_samples.maps[0])))
+    state = init(raw_keys)
+    ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds)
+    history: list[dict[str, list[float]]] = []
+    restored = load_checkpoint(ckpt, state)
+    if restored is not None:
+        state, history = restored
+        ctx.progress(f"resumed from {ckpt.name} after epoch {len(history)}")
+
+    epoch_fn = jax.vmap(lambda s, trs, vas, cl: tr.train_epoch(s, config, trs, vas, cl), in_axes=(0, None, None, None))
+    compile_s = 0.0
+    if len(history) < config.epochs:
+        epoch_compiled, compile_s = _timed_compile(epoch_fn, state, train_samples, val_samples, curve_levels)
+    epoch_seconds: list[float] = []
+    for epoch in range(len(history), config.epochs):
+        t = time.perf_counter()
+        state, m = epoch_compiled(state, train_samples, val_samples, curve_levels)
+        m = jax.device_get(m)
+        epoch_seconds.append(time.perf_counter() - t)
+        history.append({k: np.asarray(getattr(m, k), np.float64).tolist() for k in ("train_loss", "val_loss", "val_accuracy", "curve_success")})
+        save_checkpoint(ckpt, state, history)
+        curve = np.nanmean(m.curve_success) if data["curve_mazes"] else None
+        ctx.progress(f"epoch {epoch + 1}/{config.epochs}: val loss {np.mean(m.val_loss):.4f}, val accuracy "
+                     f"{np.mean(m.val_accuracy):.3f}" + (f", success {curve:.3f}" if curve is not None else "")
+                     + f" ({epoch_seconds[-1]:.1f}s)")
+
+    eval_fn = jax.vmap(lambda p, lv: tr.evaluate(p, config, *lv), in_axes=(0, None))
+    eval_compiled, c = _timed_compile(eval_fn, state.best_params, test_levels)
+    compile_s += c
+    t = time.perf_counter()
+    ev = jax.device_get(eval_compiled(state.best_params, test_levels))
+    eval_s = rollout_s = time.perf_counter() - t
+    num_batches = -(-data["test_mazes"] // min(config.rollout_batch, data["test_mazes"]))
+
+    collisions = None
+    if config.setting == FULLY_OBSERVABLE:
+        walls, _, target = test_levels
+        col_fn = jax.vmap(lambda p, w, tg: tr.collision_share(tr.scores_on_full_maps(p, config, w, tg), w), in_axes=(0, None, None))
+        col_compiled, c = _timed_compile(col_fn, state.best_params, walls, target)
+        compile_s += c
+        t = time.perf_counter()
+        collisions = np.asarray(col_compiled(state.best_params, walls, target))
+        eval_s += time.perf_counter() - t
+
+    train_s = float(np.sum(epoch_seconds))
+    sec_epoch = float(np.mean(epoch_seconds)) if epoch_seconds else None
+    sec_batch = rollout_s / num_batches
+    metrics = []
+    for i in range(len(seeds)):
+        metrics.append({
+            "success": float(ev.success[i]),
+            "spl": float(ev.spl[i]),
+            "collision_share": None if collisions is None else float(collisions[i]),
+            "val_loss": float(state.best_val_loss[i]),
+            "best_epoch": int(state.best_epoch[i]) + 1,
+            "epoch_seconds": sec_epoch,
+            "rollout_batch_seconds": float(sec_batch),
+        })
+    extras = {
+        "config": {k: v for k, v in dataclasses.asdict(config).items()},
+        "data": dict(data),
+        "train_samples": train_samples.num_samples,
+        "timing": {"seconds_per_epoch": sec_epoch, "epochs_timed": len(epoch_seconds),
+                   "seconds_per_rollout_batch": sec_batch, "rollout_batch": min(config.rollout_batch, data["test_mazes"]),
+                   "evaluation_seconds": eval_s, "compile_seconds": compile_s},
+        "curve": {
+            "epoch": list(range(1, len(history) + 1)),
+            "val_loss": [float(np.mean(h["val_loss"])) for h in history],
+            "success": [float(np.nanmean(h["curve_success"])) if data["curve_mazes"] else None for h in history],
+        },
+        # How the test episodes ended, all seeds together (envs.navigation FAILURE_NAMES).
+        "episode_ends": {name: int(np.sum(np.asarray(ev.failure) == i)) for i, name in enumerate(_failure_names())},
+        "figure": _figure_data(config, test_levels, ev),
+    }
+    try:
+        ckpt.unlink()
+    except FileNotFoundError:
+        pass
+    return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=train_s + eval_s, extras=extras)
+
+
+def _failure_names() -> tuple[str, ...]:
+    from envs.navigation import FAILURE_NAMES
+
+    return FAILURE_NAMES
+
+
+def _figure_data(config: tr.PlannerConfig, test_levels: Any, ev: tr.Evaluation) -> dict[str, Any]:
+    """The first test level, seed 0's rollout on it, and an expert path (JSON-ready)."""
+    walls, start, target = (np.asarray(x[0]) for x in test_levels)
+    first = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), ev.first)
+    steps = int(first.steps)
+    if config.embodied:
+        expert = embodied_expert_trajectory(jax.random.key(0), walls, start, target, max_len=4 * walls.size)
+    else:
+        expert = expert_trajectory(jax.random.key(0), walls, start, target, max_len=walls.size)
+    n = int(expert.length)
+    value = np.asarray(first.last_value, np.float64)
+    reward = np.asarray(first.last_reward, np.float64)
+    if value.ndim == 3:  # embodied: average over orientations
+        value, reward = value.mean(0), reward.mean(0)
+    return {
+        "setting": config.setting,
+        "walls": np.asarray(walls, int).tolist(),
+        "target": np.asarray(target).tolist(),
+        "map": np.asarray(first.last_map, np.float64).tolist(),
+        "value": value.tolist(),
+        "reward": reward.tolist(),
+        "agent": np.asarray(first.poses)[: steps + 1, -2:].tolist(),
+        "expert": np.asarray(expert.poses)[:n, -2:].tolist(),
+        "success": bool(first.success),
+    }
+
+
+def write_artifacts(records: list[dict[str, Any]], out_dir: Path, preset_name: str, options: Mapping[str, Any],
+                    extras: Mapping[str, Any] | None = None) -> None:
+    """figures/: per configuration, observation / reward / value maps of one unseen maze
+    with the expert (dashed) and agent (solid) paths; training_curves.png."""
+    from jaxplan.planners import figures
+
+    figures.write_figures(Path(out_dir), extras or {})

@@ -1,0 +1,174 @@
+"""Training of the planners: it learns, it is deterministic, and it resumes from checkpoints."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from envs import datasets
+from envs.navigation import NavigationEnv
+from jaxplan.planners import suite, training as tr
+from jaxplan.planners.data import make_samples, single_level_params
+from jaxplan.runner.api import Configuration
+
+SMALL = dict(height_cells=4, width_cells=4, min_moves=6)  # 9x9 mazes
+
+
+@pytest.fixture(scope="module")
+def small_data():
+    """One generated set of 9x9 mazes split into training, validation and test mazes."""
+    env = NavigationEnv("fully-observable")
+    ds = datasets.make_dataset(21, 220, **SMALL)
+    part = lambda a, b: jax.tree_util.tree_map(lambda x: x[a:b], ds)
+    test = part(180, 220)
+    return make_samples(env, part(0, 150)), make_samples(env, part(150, 180)), (test.walls, test.start, test.target)
+
+
+def random_policy_success(levels, episodes_per_level=4) -> float:
+    """Success of a uniformly random policy in the same environment (the baseline)."""
+    env = NavigationEnv("fully-observable")
+    walls, start, target = (jnp.repeat(x, episodes_per_level, axis=0) for x in levels)
+    params = single_level_params(env, walls, start, target)
+
+    def episode(p, key):
+        obs, state = env.reset(key, p)
+
+        def body(carry, k):
+            state, ended, success = carry
+            a = jax.random.randint(k, (), 0, env.num_actions)
+            _, state2, _, term, trunc, info = env.step(k, state, a, p)
+            return (state2, ended | term | trunc, success | (~ended & info["success"])), None
+
+        (_, _, success), _ = jax.lax.scan(body, (state, jnp.array(False), jnp.array(False)),
+                                          jax.random.split(key, p.max_steps))
+        return success
+
+    keys = jax.random.split(jax.random.key(0), walls.shape[0])
+    return float(jnp.mean(jax.jit(jax.vmap(episode))(params, keys)))
+
+
+def test_smoke_training_learns_fully_observable_mazes(small_data):
+    train, val, test = small_data
+    config = tr.PlannerConfig(algorithm="calvin", setting="fully-observable", iterations=20, hidden=32,
+                              batch_size=16, learning_rate=0.01, epochs=5)
+    result = jax.jit(lambda k: tr.train(k, config, train, val, test))(jax.random.key(0))
+    success = float(result.evaluation.success)
+    baseline = random_policy_success(test)
+    assert baseline < 0.05
+    assert success >= baseline + 0.5, (success, baseline, result.history.val_loss)
+    assert float(result.evaluation.spl) <= success + 1e-6
+    hist = np.asarray(result.history.val_loss)
+    assert hist[-1] < hist[0]
+    # The kept parameters are those of the epoch with the lowest validation loss.
+    assert int(result.state.best_epoch) == int(np.argmin(hist))
+
+
+def _tiny_config(**kw):
+    base = dict(algorithm="calvin", setting="fully-observable", iterations=3, hidden=4, batch_size=16, epochs=2,
+                loss="reweighted", rollout_batch=4)
+    base.update(kw)
+    return tr.PlannerConfig(**base)
+
+
+def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_data, tmp_path):
+    train, val, _ = small_data
+    config = _tiny_config(algorithm="vin", epochs=1).resolved()
+    keys = jnp.stack([jax.random.key(5), jax.random.key(6)])
+    init = jax.jit(jax.vmap(lambda k: tr.init_state(k, config, train.maps[0])))
+    vepoch = jax.jit(jax.vmap(lambda s: tr.train_epoch(s, config, train, val)))
+    state = init(keys)
+    one, m1 = vepoch(state)
+    again, m1_again = vepoch(init(keys))
+    for x, y in zip(jax.tree_util.tree_leaves((one, m1)), jax.tree_util.tree_leaves((again, m1_again))):
+        np.testing.assert_array_equal(x, y)  # same seeds, same numbers
+    assert not np.allclose(m1.train_loss[0], m1.train_loss[1])  # different seeds differ
+    # A seed inside the vmapped batch trains as it does alone.
+    single, m_single = jax.jit(lambda s: tr.train_epoch(s, config, train, val))(jax.tree_util.tree_map(lambda x: x[1], state))
+    np.testing.assert_allclose(m_single.val_loss, m1.val_loss[1], rtol=1e-4)
+    # Checkpoint round trip, then the next epoch equals the uninterrupted one.
+    path = tmp_path / "ckpt.npz"
+    suite.save_checkpoint(path, one, [{"val_loss": [1.0, 2.0]}])
+    restored, history = suite.load_checkpoint(path, state)
+    assert history == [{"val_loss": [1.0, 2.0]}]
+    for x, y in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(restored)):
+        np.testing.assert_array_equal(x, y)
+    two_direct, _ = vepoch(one)
+    two_resumed, _ = vepoch(restored)
+    for x, y in zip(jax.tree_util.tree_leaves(two_direct), jax.tree_util.tree_leaves(two_resumed)):
+        np.testing.assert_array_equal(x, y)
+    assert int(two_resumed.epoch[0]) == 2
+    assert suite.load_checkpoint(tmp_path / "missing.npz", state) is None
+
+
+class Killed(Exception):
+    pass
+
+
+@dataclass
+class FakeContext:
+    out_dir: Path
+    cache_dir: Path
+    kill_after_epoch: int | None = None
+    messages: list = field(default_factory=list)
+
+    def progress(self, message: str) -> None:
+        self.messages.append(message)
+        if self.kill_after_epoch is not None and message.startswith(f"epoch {self.kill_after_epoch}/"):
+            raise Killed(message)
+
+    def run_seeds(self, train, seeds):  # pragma: no cover - not used by this suite
+        raise NotImplementedError
+
+
+def test_run_configuration_resumes_after_a_kill(tmp_path, small_data, monkeypatch):
+    train, val, test = small_data
+    sub = lambda s, n: s.replace(maps=s.maps[:n], episode=s.episode[:n], time=s.time[:n])
+    test = tuple(x[:4] for x in test)
+    monkeypatch.setattr(suite, "load_data", lambda config, data, cache: (sub(train, 64), sub(val, 16), test, None))
+    options = dict(train_mazes=12, val_mazes=4, test_mazes=4, epochs=2, hidden=4, iterations=3, batch_size=16,
+                   rollout_batch=4)
+    cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0, 1), options)
+    ctx = FakeContext(tmp_path / "out", tmp_path / "cache", kill_after_epoch=1)
+    with pytest.raises(Killed):
+        suite.run_configuration(cfg, ctx)
+    config, data = suite.planner_config(cfg)
+    assert suite.checkpoint_path(ctx.cache_dir, config, data, (0, 1)).exists()
+    ctx2 = FakeContext(tmp_path / "out", tmp_path / "cache")
+    result = suite.run_configuration(cfg, ctx2)
+    assert any(m.startswith("resumed from") and m.endswith("after epoch 1") for m in ctx2.messages), ctx2.messages
+    assert [m.split(":")[0] for m in ctx2.messages if m.startswith("epoch")] == ["epoch 2/2"]
+    assert not suite.checkpoint_path(ctx.cache_dir, config, data, (0, 1)).exists()
+    assert len(result.metrics) == 2
+    for m in result.metrics:
+        assert 0.0 <= m["success"] <= 1.0 and 0.0 <= m["spl"] <= m["success"] + 1e-9
+        assert 0.0 <= m["collision_share"] <= 1.0
+    assert result.extras["curve"]["epoch"] == [1, 2]
+    fig = result.extras["figure"]
+    assert np.asarray(fig["map"]).shape == (9, 9, 2) and fig["agent"][0] == np.asarray(fig["expert"])[0].tolist()
+    # The figures render from these extras.
+    suite.write_artifacts([], tmp_path / "out", "test", options, {cfg.label: result.extras})
+    assert (tmp_path / "out" / "figures" / "vin__fully-observable__standard.png").stat().st_size > 1000
+    assert (tmp_path / "out" / "training_curves.png").exists()
+
+
+def test_options_are_checked():
+    from jaxplan.errors import ConfigError
+
+    bad = Configuration("calvin-2d", "x", "calvin", "fully-observable", "standard", (0,), {"epochs": 0})
+    with pytest.raises(ConfigError):
+        suite.planner_config(bad)
+    with pytest.raises(ConfigError):
+        suite.planner_config(Configuration("calvin-2d", "x", "calvin", "fully-observable", "standard", (0,), {"epoch": 3}))
+    with pytest.raises(ConfigError):
+        suite.planner_config(Configuration("calvin-ablation", "x", "vin", "partially-observable", "lq+lp", (0,), {}))
+    cfg = Configuration("calvin-2d", "x", "gppn", "embodied", "reweighted", (0,), {"epochs": 3, "gppn": {"hidden": 16}})
+    config, _ = suite.planner_config(cfg)
+    assert (config.hidden, config.epochs, config.loss, config.beta, config.gppn_kernel, config.learning_rate) == (16, 3, "reweighted", 0.1, 5, 1e-3)
+    config, _ = suite.planner_config(Configuration("calvin-ablation", "x", "calvin", "partially-observable", "lq+la", (0,), {}))
+    assert config.loss_terms == ("lq", "la") and config.loss == "reweighted" and config.iterations == 60
