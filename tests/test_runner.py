@@ -45,6 +45,22 @@ def test_results_files_have_schema_and_provenance(suite_file, tmp_path):
     assert not list(d.glob(".partial*")) and not list(d.glob("*.tmp"))
 
 
+def test_preset_subfolder_keeps_presets_apart(tmp_path):
+    """A preset with ``subfolder`` writes OUT/SUITE/SUBFOLDER and leaves the other presets' files."""
+    smoke_preset = fixture_suite_text().split("[presets.smoke]")[1]
+    extra_preset = '[presets.extra]\nsubfolder = "extra"' + smoke_preset.replace("[presets.smoke.options]", "[presets.extra.options]")
+    text = fixture_suite_text() + extra_preset
+    p = tmp_path / "fixture.toml"
+    p.write_text(text)
+    suite = load_suite_file(p)
+    assert suite.presets["extra"].subfolder == "extra" and suite.presets["smoke"].subfolder == "smoke"
+    run_suite(suite, "smoke", tmp_path / "out", log=lambda m: None)
+    d = run_suite(suite, "extra", tmp_path / "out", log=lambda m: None)
+    assert d == tmp_path / "out" / "fixture" / "extra"
+    check_results(json.loads((d / "results.json").read_text()), "fixture", "extra")
+    assert (tmp_path / "out" / "fixture" / "smoke" / "results.json").exists()
+
+
 def test_same_seed_same_numbers_and_seeds_differ(suite_file, tmp_path):
     a = _run(suite_file, tmp_path / "a")
     b = _run(suite_file, tmp_path / "b")
@@ -121,6 +137,8 @@ BAD_SUITES = {
     "bad seeds": (fixture_suite_text().replace("seeds = 2", "seeds = -1"), "seeds must be >= 1"),
     "missing module": (fixture_suite_text(module="no_such_module_xyz"), "cannot import module"),
     "bad option value": (fixture_suite_text().replace("steps = 10", "steps = -3"), "option steps must be a positive integer"),
+    "bad subfolder": (fixture_suite_text().replace("seeds = 2", 'seeds = 2\nsubfolder = "../up"'),
+                      "subfolder must be a plain folder name"),
 }
 
 

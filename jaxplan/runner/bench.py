@@ -30,7 +30,10 @@ def default_cache_dir() -> Path:
 
 
 def output_dir(out: Path, suite: Suite, preset: str) -> Path:
-    return out / suite.name / "smoke" if preset == "smoke" else out / suite.name
+    """OUT/SUITE, or OUT/SUITE/SUBFOLDER for a preset with one (the smoke preset: smoke/)."""
+    p = suite.presets.get(preset)
+    sub = p.subfolder if p is not None else ("smoke" if preset == "smoke" else "")
+    return out / suite.name / sub if sub else out / suite.name
 
 
 @dataclass

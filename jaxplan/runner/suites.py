@@ -19,6 +19,7 @@ A suite file::
     seeds = 3                           # count (seeds 0..n-1) or an explicit list
     algorithms = [...]; settings = [...]; variants = [...]   # product of the three
     configurations = [{algorithm=..., setting=..., variant=...}]  # or an explicit list
+    subfolder = "mjx"                   # optional: results under OUT/SUITE/mjx (smoke: "smoke")
     [presets.NAME.options]              # free-form options for the module
 """
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import importlib
 import itertools
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +39,7 @@ from jaxplan.runner.api import Configuration
 
 BENCHMARKS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 KNOWN_KEYS = {"name", "description", "module", "default", "bench_preset", "table", "published", "smoke", "presets"}
-PRESET_KEYS = {"seeds", "algorithms", "settings", "variants", "configurations", "options", "description"}
+PRESET_KEYS = {"seeds", "algorithms", "settings", "variants", "configurations", "options", "description", "subfolder"}
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,7 @@ class Preset:
     configurations: tuple[tuple[str, str, str], ...]
     options: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+    subfolder: str = ""  # results go to OUT/SUITE/SUBFOLDER ("smoke" for the smoke preset)
 
 
 @dataclass(frozen=True)
@@ -173,7 +176,10 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
         options = p.get("options", {})
         if not isinstance(options, Mapping):
             raise ConfigError(f"{pw}: options must be a table")
-        presets[pname] = Preset(pname, seeds, tuple(confs), dict(options), str(p.get("description", "")))
+        subfolder = p.get("subfolder", "smoke" if pname == "smoke" else "")
+        if not isinstance(subfolder, str) or not re.fullmatch(r"[A-Za-z0-9_.-]*", subfolder) or subfolder in (".", ".."):
+            raise ConfigError(f"{pw}: subfolder must be a plain folder name (letters, digits, . _ -), got {subfolder!r}")
+        presets[pname] = Preset(pname, seeds, tuple(confs), dict(options), str(p.get("description", "")), subfolder)
 
     bench_preset = data.get("bench_preset", "smoke" if "smoke" in presets else next(iter(presets)))
     if bench_preset not in presets:
