@@ -32,7 +32,7 @@ class _Entry:
 _REGISTRY: dict[str, _Entry] = {}
 
 
-def register(name: str, factory: Factory, *, overwrite: bool = False, **defaults: Any) -> None:
+def register(name: str, factory: Factory, /, *, overwrite: bool = False, **defaults: Any) -> None:
     """Register ``name``; ``factory`` is a callable or a lazy ``"module:attribute"`` string.
 
     ``defaults`` are keyword arguments ``make`` passes unless the caller overrides them.
@@ -123,3 +123,8 @@ register("MazePartial-v0", "envs.navigation:NavigationEnv", mode="partially-obse
 register("MazeEmbodied-v0", "envs.navigation:NavigationEnv", mode="embodied")
 register("Corridor-v0", "envs.corridor:Corridor", length=10)
 register("CartPole-v1", "envs.cartpole:CartPole")
+# Gymnasium's v5 MuJoCo locomotion tasks stepped with MJX (envs/mjx); make() passes
+# Gymnasium's constructor keywords (reset_noise_scale, ctrl_cost_weight, ...) through.
+for _task in ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Reacher", "Swimmer", "Walker2d"):
+    register(f"{_task}-v5", "envs.mjx:make_task", name=f"{_task}-v5")
+del _task
