@@ -78,3 +78,49 @@ def test_gaussian_actions_learn_a_continuous_bandit(algorithm):
     assert np.all(out["curve_return"][:, 0] < -0.8), out["curve_return"][:, 0]
     assert np.all(out["return"] > -0.8), out["return"]
     assert np.all(out["greedy_return"] > -0.3), out["greedy_return"]
+
+
+class _ScaledPointTarget(_PointTarget):
+    """The bandit with the target observed as 1000 + 500 * target: tanh features saturate unnormalised."""
+
+    name = "ScaledPointTarget"
+
+    def reset(self, key, params):
+        obs, state = super().reset(key, params)
+        return 1000.0 + 500.0 * obs, state
+
+    def step(self, key, state, action, params):
+        obs, *rest = super().step(key, state, action, params)
+        return (1000.0 + 500.0 * obs, *rest)
+
+    def observation_space(self, params):
+        return Box(500.0, 1500.0, (1,))
+
+
+registry.register("ScaledPointTarget-test", _ScaledPointTarget, overwrite=True)
+
+
+def test_observation_normalisation_in_training_and_frozen_in_evaluation():
+    """With normalize_obs the running statistics are part of the training state, pooled over
+    the run's envs; the greedy evaluation reuses them frozen, so it scores as training does
+    (evaluating on raw 1000 + 500 t observations would aim the mean far off the target)."""
+    base = dict(algorithm="ppo", env="ScaledPointTarget-test", total_steps=6400, n_envs=4, n_steps=16,
+                batch_size=64, n_epochs=10, gae_lambda=1.0, learning_rate=1e-3, eval_envs=64)
+    keys = jax.vmap(jax.random.key)(np.arange(2))
+    runs = {}
+    for normalize in (False, True):
+        config = TrainConfig(normalize_obs=normalize, **base).validate()
+        runs[normalize] = jax.tree.map(np.asarray, jax.jit(jax.vmap(make_train(config)))(keys))
+    assert np.all(runs[True]["return"] > -0.8), runs[True]["return"]
+    assert np.all(runs[True]["greedy_return"] > -0.3), runs[True]["greedy_return"]
+    assert np.all(runs[True]["greedy_return"] > runs[False]["greedy_return"] + 0.1), (
+        runs[True]["greedy_return"], runs[False]["greedy_return"])
+
+
+def test_mujoco_settings_are_rl_zoo_defaults_with_normalisation():
+    c = setting_config("soap", "hopper")
+    assert (c.env, c.total_steps, c.n_envs, c.n_steps, c.batch_size, c.n_epochs) == ("Hopper-v5", 1_000_000, 1, 2048, 64, 10)
+    assert (c.gamma, c.gae_lambda, c.learning_rate, c.clip_range, c.ent_coef) == (0.99, 0.95, 3e-4, 0.2, 0.0)
+    assert c.normalize_obs and not setting_config("ppo", "cartpole").normalize_obs
+    env, params = registry.make(c.env)
+    assert type(env).__name__ == "Hopper" and params.max_steps == 1000

@@ -15,7 +15,12 @@ from jaxplan.errors import ConfigError
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac")
 CORRIDOR_STEPS: dict[int, int] = {3: 8_000, 10: 40_000, 20: 100_000}
-SETTINGS: tuple[str, ...] = tuple(f"corridor-{n}" for n in CORRIDOR_STEPS) + ("cartpole",)
+# MuJoCo settings -> the registry name of the MJX task (envs/mjx, Gymnasium v5 definitions)
+MUJOCO_TASKS: dict[str, str] = {
+    "ant": "Ant-v5", "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5", "humanoid": "Humanoid-v5",
+    "reacher": "Reacher-v5", "swimmer": "Swimmer-v5", "walker2d": "Walker2d-v5",
+}
+SETTINGS: tuple[str, ...] = tuple(f"corridor-{n}" for n in CORRIDOR_STEPS) + ("cartpole",) + tuple(MUJOCO_TASKS)
 
 
 def _static(default: Any) -> Any:
@@ -41,6 +46,7 @@ class TrainConfig:
     lstm_hidden: int = _static(64)
     anneal_lr: bool = _static(False)  # lr * progress_remaining (rl-zoo "lin_")
     anneal_clip: bool = _static(False)
+    normalize_obs: bool = _static(False)  # running mean/std of observations (envs.normalize), pooled over envs
     adam_eps: float = _static(1e-5)
     return_window: int = _static(100)  # "return" = mean of the last 100 training episodes
     curve_points: int = _static(100)  # learning-curve points kept (downsampled updates)
@@ -91,6 +97,10 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     clip 0.2, lr 3e-4, 8k / 40k / 100k steps for L = 3 / 10 / 20.
     cartpole: rl-zoo's tuned CartPole-v1: 8 envs, 1e5 steps, n_steps 32, batch 256,
     lambda 0.8, gamma 0.98, 20 epochs, lr 1e-3 and clip 0.2 both decayed linearly.
+    MuJoCo tasks (ant, halfcheetah, hopper, humanoid, reacher, swimmer, walker2d): rl-zoo's
+    PPO defaults with observation normalisation ("normalize: true"; options.md): 1 env,
+    n_steps 2048, batch 64, 10 epochs, gamma 0.99, lambda 0.95, lr 3e-4, clip 0.2, 1e6 steps.
+    (rl-zoo's VecNormalize also scales rewards; only observations are normalised here.)
     """
     if setting.startswith("corridor-"):
         try:
@@ -108,6 +118,12 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
             env="CartPole-v1", env_kwargs=(), total_steps=100_000, n_envs=8, n_steps=32,
             batch_size=256, n_epochs=20, gamma=0.98, gae_lambda=0.8, ent_coef=0.0,
             learning_rate=1e-3, clip_range=0.2, anneal_lr=True, anneal_clip=True,
+        )
+    elif setting in MUJOCO_TASKS:
+        base = dict(
+            env=MUJOCO_TASKS[setting], env_kwargs=(), total_steps=1_000_000, n_envs=1, n_steps=2048,
+            batch_size=64, n_epochs=10, gamma=0.99, gae_lambda=0.95, ent_coef=0.0,
+            learning_rate=3e-4, clip_range=0.2, normalize_obs=True,
         )
     else:
         raise ConfigError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")

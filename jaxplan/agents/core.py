@@ -25,7 +25,8 @@ import optax
 from flax import struct
 
 from envs import registry
-from envs.wrappers import tree_select, wrap
+from envs.normalize import NormalizeObservation, stats_of
+from envs.wrappers import AutoReset, EpisodeStatistics, tree_select, wrap
 from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.networks import ActionSpec, Params, flatten_obs
 
@@ -175,8 +176,27 @@ class EpisodeBuffer:
 
 # --- training ----------------------------------------------------------------------------
 
+ENV_AXIS = "envs"  # name of the vmap axis over a run's environments (pooled normalisation)
+
+
 def make_env(config: TrainConfig) -> tuple[Any, Any]:
     return registry.make(config.env, **dict(config.env_kwargs))
+
+
+def training_env(base_env: Any, config: TrainConfig) -> Any:
+    """The training stack: ``EpisodeStatistics(AutoReset(env))``, with observation
+    normalisation (running moments pooled over the ``ENV_AXIS`` batch, as one SB3
+    ``VecNormalize`` over the run's envs) between the two when ``config.normalize_obs``."""
+    if not config.normalize_obs:
+        return wrap(base_env)
+    return EpisodeStatistics(NormalizeObservation(AutoReset(base_env), axis_name=ENV_AXIS))
+
+
+def observation_stats(env_state: Any, config: TrainConfig) -> Any:
+    """The normalisation statistics in a batched training-env state (None without)."""
+    if not config.normalize_obs:
+        return None
+    return stats_of(env_state.env_state)
 
 
 def _batched(tree: PyTree, n: int) -> PyTree:
@@ -215,7 +235,7 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     ``curve_steps`` / ``curve_return`` (the running last-100 mean after each kept update).
     """
     base_env, env_params = make_env(config)
-    env = wrap(base_env)  # EpisodeStatistics(AutoReset(env))
+    env = training_env(base_env, config)  # EpisodeStatistics([NormalizeObservation](AutoReset(env)))
     spec = ActionSpec.from_space(base_env.action_space(env_params))
     obs_dim = int(np.prod(base_env.observation_space(env_params).shape))
     N, T = config.n_envs, config.n_steps
@@ -225,13 +245,13 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     params = algorithm.init_params(k_init, obs_dim, spec, config)
     tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.scale_by_adam(eps=config.adam_eps))
     opt_state = tx.init(params)
-    obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, N), env_params)
+    obs, env_state = jax.vmap(env.reset, in_axes=(0, None), axis_name=ENV_AXIS)(jax.random.split(k_reset, N), env_params)
     memory0 = _batched(algorithm.initial_memory(config, spec), N)
     act = jax.vmap(
         lambda p, m, o, k: algorithm.act(p, m, o, k, config, spec, False), in_axes=(None, 0, 0, 0)
     )
     value = jax.vmap(lambda p, m, o: algorithm.value(p, m, o, config, spec), in_axes=(None, 0, 0))
-    env_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    env_step = jax.vmap(env.step, in_axes=(0, 0, 0, None), axis_name=ENV_AXIS)
     flat = jax.vmap(flatten_obs)
 
     def rollout_step(carry, step_key):
@@ -289,12 +309,13 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     carry = (params, opt_state, env_state, obs, memory0, jnp.ones((N,), bool),
              EpisodeBuffer.create(config.return_window), key)
     carry, history = jax.lax.scan(update_step, carry, jnp.arange(n_updates))
-    params, episodes, key = carry[0], carry[6], carry[7]
+    params, env_state, episodes, key = carry[0], carry[2], carry[6], carry[7]
 
     keep = np.unique(np.linspace(0, n_updates - 1, min(config.curve_points, n_updates)).round().astype(int))
     metrics = {
         "return": episodes.mean(),
-        "greedy_return": evaluate(params, jax.random.fold_in(key, 1), config, algorithm),
+        "greedy_return": evaluate(params, jax.random.fold_in(key, 1), config, algorithm,
+                                  observation_stats(env_state, config)),
         "episodes": episodes.count,
         "curve_steps": jnp.asarray((keep + 1) * config.rollout_size, jnp.int32),
         "curve_return": history["curve_return"][keep],
@@ -303,15 +324,23 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     return metrics
 
 
-def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> jax.Array:
+def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Algorithm,
+             obs_stats: Any = None) -> jax.Array:
     """Mean undiscounted return of ``config.eval_envs`` greedy episodes (the first episode
-    of each env, at most ``eval_steps`` steps; the agent's memory runs as in training)."""
+    of each env, at most ``eval_steps`` steps; the agent's memory runs as in training).
+    With ``config.normalize_obs`` the observations are normalised by ``obs_stats``, the
+    training run's final statistics, frozen."""
     env, env_params = make_env(config)
     spec = ActionSpec.from_space(env.action_space(env_params))
     E = config.eval_envs
     steps = config.eval_steps or int(env_params.max_steps)
     k_reset, k_steps = jax.random.split(key)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, E), env_params)
+    if config.normalize_obs:
+        env = NormalizeObservation(env, update=False)
+        obs, state = jax.vmap(env.reset_with_stats, in_axes=(0, None, None))(
+            jax.random.split(k_reset, E), env_params, obs_stats)
+    else:
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, E), env_params)
     memory = _batched(algorithm.initial_memory(config, spec), E)
     act = jax.vmap(lambda m, o, k: algorithm.act(params, m, o, k, config, spec, True))
     env_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
