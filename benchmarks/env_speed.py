@@ -3,8 +3,16 @@
 One configuration = (policy, environment, batch size). The measured program resets
 ``batch`` environments and runs ``steps`` vmapped steps of a uniformly random policy in a
 ``lax.scan`` through the AutoReset and EpisodeStatistics wrappers (the code path a
-training run uses). Compile time is measured apart; run time is the median of
+training run uses); the program returns a checksum of every observation, so none of the
+step's work is dropped by XLA's dead-code elimination. Compile time is measured apart; run time is the median of
 ``repeats`` executions. steps_per_second = batch * steps / run seconds.
+
+MJX settings (``mjx-<task>``, envs/mjx with Gymnasium's v5 definitions) are measured the
+same way, and beside them, in the same configuration, Gymnasium's own C-MuJoCo version of
+the task (``gymnasium.make("<Task>-v5")``, one environment, float64) stepped in a plain
+Python loop of random actions, resetting at episode ends, for ``gym_steps`` steps:
+``gymnasium_steps_per_second`` and ``ratio_to_gymnasium`` (MJX / Gymnasium). Only MJX
+runs in the jitted program; Gymnasium's loop is timed after it on the same machine.
 """
 
 from __future__ import annotations
@@ -27,13 +35,22 @@ ENVIRONMENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "corridor-10": ("Corridor-v0", {"length": 10}),
     "cartpole": ("CartPole-v1", {}),
 }
+MJX_TASKS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Reacher", "Swimmer", "Walker2d")
+ENVIRONMENTS.update({f"mjx-{t.lower()}": (f"{t}-v5", {}) for t in MJX_TASKS})
 SETTINGS = tuple(ENVIRONMENTS)
-BATCHES = (1, 16, 64, 256, 1024, 4096, 16384)
+BATCHES = (1, 16, 64, 128, 256, 1024, 4096, 16384)
 VARIANTS = tuple(f"batch-{b}" for b in BATCHES)
 
 
 def batch_size(variant: str) -> int:
     return int(variant.removeprefix("batch-"))
+
+
+def observation_checksum(obs: Any) -> jax.Array:
+    """A sum over every observation leaf: the program returns it, so XLA must build the
+    observations, as a policy reading them would (a rollout that drops them times a step
+    without its observation, which for the maze is the larger part of the step)."""
+    return sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree.leaves(obs))
 
 
 def make_rollout(env: Any, params: Any, batch: int, steps: int):
@@ -53,15 +70,34 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int):
             state, key = carry
             key, k_act, k_step = jax.random.split(key, 3)
             actions = sample_actions(k_act)
-            _, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_step, batch), state, actions, params
             )
-            return (state, key), (reward.sum(), (terminated | truncated).sum())
+            return (state, key), (reward.sum(), (terminated | truncated).sum(), observation_checksum(obs))
 
-        _, (rewards, ends) = jax.lax.scan(body, (state, k_run), None, length=steps)
-        return {"reward_sum": rewards.sum(), "episodes": ends.sum()}
+        _, (rewards, ends, checksums) = jax.lax.scan(body, (state, k_run), None, length=steps)
+        return {"reward_sum": rewards.sum(), "episodes": ends.sum(), "observation_checksum": checksums.sum()}
 
     return rollout
+
+
+def gymnasium_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
+    """Steps/s of Gymnasium's own ``env_id`` (C MuJoCo) in a Python loop of random actions."""
+    import time
+
+    import gymnasium
+
+    env = gymnasium.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    seconds = time.perf_counter() - start
+    env.close()
+    return steps / seconds
 
 
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
@@ -87,6 +123,13 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         }
         for i in range(n_seeds)
     ]
+    if cfg.setting.startswith("mjx-"):
+        gym_steps = int(cfg.options.get("gym_steps", 2000))
+        if gym_steps < 1:
+            raise ConfigError(f"env-speed options: gym_steps must be >= 1, got {gym_steps}")
+        gym_sps = gymnasium_steps_per_second(name, gym_steps)
+        for m in metrics:
+            m.update(gymnasium_steps_per_second=gym_sps, ratio_to_gymnasium=sps / gym_sps)
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds)
 
 
@@ -113,4 +156,20 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             cells.append("-" if r is None else
                          f"{r['metrics']['steps_per_second'] / 1e6:.2f} ({r['compile_seconds']:.1f})")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    mjx = [s for s in settings if s.startswith("mjx-")]
+    if mjx:
+        lines += [
+            "",
+            "MJX against Gymnasium's C MuJoCo, same task, same machine, same run: MJX steps/s of",
+            "the whole batch / Gymnasium steps/s of one environment in a Python loop.",
+            "",
+            "| task | Gymnasium steps/s | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
+            "|---|---|" + "---|" * len(batches),
+        ]
+        for s in mjx:
+            rows = [cell[(s, b)] for b in batches if (s, b) in cell]
+            gym = rows[0]["metrics"]["gymnasium_steps_per_second"] if rows else float("nan")
+            ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_gymnasium']:.2f}"
+                      for b in batches]
+            lines.append(f"| {s} | {gym:.0f} | " + " | ".join(ratios) + " |")
     return "\n".join(lines) + "\n"
