@@ -193,3 +193,40 @@ def test_suite_options_are_validated():
         training_config("ppo", "cartpole", {"epochs": 3})
     with pytest.raises(ConfigError, match="positive int"):
         training_config("ppo", "cartpole", {"total_steps": -5})
+
+
+def test_random_policy_baseline_matches_gymnasium_cartpole():
+    """The normalised score's 0: a random policy on the JAX CartPole scores what it scores on
+    Gymnasium's own CartPole-v1 (about 22; 100 episodes per seed, 3 seeds vs 600 episodes)."""
+    import gymnasium
+
+    from jaxplan.agents.suite import random_returns
+
+    ours = random_returns("CartPole-v1", (), (0, 1, 2))
+    assert ours == random_returns("CartPole-v1", (), (0, 1, 2)) and len(set(ours)) == 3
+    env = gymnasium.make("CartPole-v1")
+    env.action_space.seed(0)
+    lengths = []
+    for episode in range(600):
+        env.reset(seed=episode)
+        n, done = 0, False
+        while not done:
+            _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+            n, done = n + r, terminated or truncated
+        lengths.append(n)
+    assert abs(np.mean(ours) - np.mean(lengths)) < 2.0, (ours, np.mean(lengths))
+
+
+def test_normalised_scores_in_the_table():
+    from jaxplan.agents.suite import format_table
+    from jaxplan.runner.suites import load_suite_file
+    from pathlib import Path
+
+    suite = load_suite_file(Path(__file__).resolve().parents[1] / "benchmarks" / "soap-classic.toml")
+    rec = lambda a, ret, rnd: {"algorithm": a, "setting": "cartpole", "variant": "default", "seed": 0,
+                               "metrics": {"return": ret, "greedy_return": ret, "random_return": rnd},
+                               "compile_seconds": 1.0, "run_seconds": 1.0}
+    text = format_table([rec("ppo", 260.0, 20.0), rec("soap", 500.0, 20.0)], suite, "cpu")
+    row = [line for line in text.splitlines() if line.startswith("| cartpole | 20.00 |")]
+    # measured: (260-20)/(500-20) = 0.50 and 1.00; published: PPO 499.65 and SOAP 500.0 (best)
+    assert row and "0.50 / 1.00" in row[0] and "1.00 / 1.00" in row[0], text

@@ -3,7 +3,9 @@
 Implements jaxplan.runner.api: one configuration = one agent on one setting, all seeds
 trained in one vmapped program (``ctx.run_seeds``). Per-seed metrics: ``return`` (mean
 of the last 100 training episodes, the thesis' metric), ``greedy_return`` (greedy
-evaluation after training) and ``episodes``. Extras: the learning curve of every seed,
+evaluation after training), ``episodes`` and ``random_return`` (a uniformly random policy's
+mean return over 100 episodes of the same setting, from the seed's own draws: the 0 of the
+normalised score of tables.md, (score - random) / (best - random)). Extras: the learning curve of every seed,
 throughput (environment steps per second summed over seeds, compile time apart) and the
 full training configuration.
 
@@ -14,13 +16,14 @@ Preset options (all optional): ``total_steps`` (int, replaces the thesis' budget
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from jaxplan.agents.config import ALGORITHMS, SETTINGS, TrainConfig, setting_config  # noqa: F401 (the runner reads SETTINGS)
+from jaxplan.agents.config import ALGORITHMS, MUJOCO_TASKS, SETTINGS, TrainConfig, setting_config  # noqa: F401 (the runner reads SETTINGS)
 from jaxplan.agents.train import make_train
 from jaxplan.errors import ConfigError
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
@@ -52,14 +55,73 @@ def training_config(algorithm: str, setting: str, options: Mapping[str, Any]) ->
     return config.replace(total_steps=steps).validate()
 
 
+RANDOM_EPISODES = 100
+
+
+@functools.lru_cache(maxsize=64)
+def random_returns(env_name: str, env_kwargs: tuple[tuple[str, Any], ...], seeds: tuple[int, ...],
+                   episodes: int = RANDOM_EPISODES) -> tuple[float, ...]:
+    """Per seed, the mean undiscounted return of a uniformly random policy
+    (``action_space.sample``) over ``episodes`` episodes of the environment. MuJoCo tasks use
+    Gymnasium's own C-MuJoCo version (the MJX tasks match it step for step,
+    tests/test_mjx_parity.py), which needs no compilation; the others run the JAX
+    environment, vmapped over episodes and seeds in one program."""
+    if env_name in MUJOCO_TASKS.values():
+        import gymnasium
+
+        env = gymnasium.make(env_name, **dict(env_kwargs))
+        means = []
+        for seed in seeds:
+            env.action_space.seed(seed)
+            total = 0.0
+            for episode in range(episodes):
+                env.reset(seed=seed * 100_003 + episode)
+                done = False
+                while not done:
+                    _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+                    total += float(reward)
+                    done = terminated or truncated
+            means.append(total / episodes)
+        env.close()
+        return tuple(means)
+    import jax
+    import jax.numpy as jnp
+
+    from envs import registry
+
+    env, params = registry.make(env_name, **dict(env_kwargs))
+    space = env.action_space(params)
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def run(key: jax.Array) -> jax.Array:
+        k_reset, k_steps = jax.random.split(key)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), params)
+
+        def body(carry, k):
+            state, alive, total = carry
+            k_act, k_env = jax.random.split(k)
+            action = jax.vmap(space.sample)(jax.random.split(k_act, episodes))
+            _, state, reward, terminated, truncated, _ = step(jax.random.split(k_env, episodes), state, action, params)
+            total = total + jnp.where(alive, reward, 0.0)
+            return (state, alive & ~(terminated | truncated), total), None
+
+        init = (state, jnp.ones((episodes,), bool), jnp.zeros((episodes,), jnp.float32))
+        (_, _, total), _ = jax.lax.scan(body, init, jax.random.split(k_steps, int(params.max_steps)))
+        return total.mean()
+
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(s), 0x5EED))(jnp.asarray(seeds))
+    return tuple(float(v) for v in jax.jit(jax.vmap(run))(keys))
+
+
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     config = training_config(cfg.algorithm, cfg.setting, cfg.options)
     ctx.progress(f"{cfg.label}: {config.n_updates} updates of {config.rollout_size} steps, {len(cfg.seeds)} seeds")
     run = ctx.run_seeds(make_train(config), cfg.seeds)
     out = run.outputs
+    randoms = random_returns(config.env, config.env_kwargs, tuple(int(x) for x in cfg.seeds))
     metrics = [
         {"return": float(out["return"][i]), "greedy_return": float(out["greedy_return"][i]),
-         "episodes": float(out["episodes"][i])}
+         "episodes": float(out["episodes"][i]), "random_return": randoms[i]}
         for i in range(len(cfg.seeds))
     ]
     steps = config.n_updates * config.rollout_size
@@ -120,3 +182,46 @@ def write_artifacts(records: Sequence[Mapping[str, Any]], out_dir: Path, preset_
         fig.tight_layout()
         fig.savefig(Path(out_dir) / f"curves_{setting}.png")
         plt.close(fig)
+
+
+def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: str) -> str:
+    """The runner's table (measured beside published), then normalised scores (tables.md):
+    (score - random) / (best - random) per setting, with this run's random-policy score;
+    measured scores against the best measured agent, published against the best published."""
+    from jaxplan.runner.bench import generic_table
+
+    text = generic_table(list(records), suite, preset_name)
+    by: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for r in records:
+        by.setdefault((r["setting"], r["algorithm"]), []).append(r["metrics"])
+    settings = list(dict.fromkeys(r["setting"] for r in records))
+    algorithms = [a for a in ALGORITHMS if any(k[1] == a for k in by)]
+    randoms = {s: [m.get("random_return") for (s2, _), ms in by.items() if s2 == s for m in ms] for s in settings}
+    if not any(v is not None for vs in randoms.values() for v in vs):
+        return text
+    lines = [
+        "",
+        "## Normalised scores",
+        "",
+        "(score - random) / (best - random) per setting; random: a uniformly random policy's mean",
+        "return in this run (100 episodes per seed). Measured: this run's means, best = the best",
+        "measured agent here; published: the thesis' numbers, best = the best published agent.",
+        "",
+        "| setting | random | " + " | ".join(f"{LABELS.get(a, a)} measured / published" for a in algorithms) + " |",
+        "|---|---|" + "---|" * len(algorithms),
+    ]
+    for s in settings:
+        rand = float(np.mean([v for v in randoms[s] if v is not None]))
+        measured = {a: float(np.mean([m["return"] for m in by[(s, a)]])) for a in algorithms if (s, a) in by}
+        published = {a: suite.published_value(a, s, "default") for a in algorithms}
+        published = {a: float(v) for a, v in published.items() if v is not None}
+
+        def norm(values: Mapping[str, float], a: str) -> str:
+            if a not in values or not values:
+                return "-"
+            span = max(values.values()) - rand
+            return "-" if span <= 0 else f"{(values[a] - rand) / span:.2f}"
+
+        cells = [f"{norm(measured, a)} / {norm(published, a)}" for a in algorithms]
+        lines.append(f"| {s} | {rand:.2f} | " + " | ".join(cells) + " |")
+    return text + "\n".join(lines) + "\n"
