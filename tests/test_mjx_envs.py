@@ -375,3 +375,20 @@ def test_gymnasium_make_jaxplan_task_takes_gymnasiums_keywords(task: str) -> Non
     assert ours.action_space == theirs.action_space
     with pytest.raises(UserError, match="allowed"):
         gymnasium.make(f"jaxplan/{task}-v5", not_a_keyword=1)
+
+
+def test_model_first_built_inside_a_trace_holds_no_tracers() -> None:
+    """Training programs build their environment inside ``jit``; the cached device model
+    must be concrete, or the next program using it sees the first one's tracers."""
+    from envs.mjx.base import device_model
+
+    device_model.cache_clear()
+
+    def program(x):
+        _, params = make_task("Reacher")
+        return x + params.model.opt.timestep + jnp.sum(params.model.body_mass)
+
+    first = jax.jit(program)(1.0)
+    _, params = make_task("Reacher")
+    assert not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params.model))
+    assert float(jax.jit(lambda x: program(x) * 2.0)(1.0)) == pytest.approx(2.0 * float(first))

@@ -90,8 +90,14 @@ def load_model(xml_path: str, solver: int | None = None) -> mujoco.MjModel:
 
 @lru_cache(maxsize=32)
 def device_model(xml_path: str, solver: int | None = None) -> mjx.Model:
-    """``mjx.put_model`` of ``load_model(xml_path, solver)`` with the pure-JAX implementation."""
-    return mjx.put_model(load_model(xml_path, solver), impl="jax")
+    """``mjx.put_model`` of ``load_model(xml_path, solver)`` with the pure-JAX implementation.
+
+    Evaluated eagerly even when first called while a function is being traced (a training
+    program builds its environment inside ``jit``): ``put_model`` runs jnp operations, and
+    without ``ensure_compile_time_eval`` the cache would keep that trace's tracers and leak
+    them into the next program that asks for the same model."""
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(load_model(xml_path, solver), impl="jax")
 
 
 @struct.dataclass
