@@ -3,10 +3,10 @@
 Implements jaxplan.runner.api: one configuration = one agent on one setting, all seeds
 trained in one vmapped program (``ctx.run_seeds``). Per-seed metrics: ``return`` (mean
 of the last 100 training episodes, the thesis' metric), ``greedy_return`` (greedy
-evaluation after training), ``episodes`` and ``random_return`` (a uniformly random policy's
-mean return over 100 episodes of the same setting, from the seed's own draws: the 0 of the
-normalised score of tables.md, (score - random) / (best - random)). Extras: the learning curve of every seed,
-throughput (environment steps per second summed over seeds, compile time apart) and the
+evaluation after training), ``episodes`` and ``random_return`` (a uniformly random
+policy's mean return over 100 episodes of the same setting, from the seed's own draws: the
+0 of tables.md's normalised score, (score - random) / (best - random)). Extras: the
+learning curve of every seed, throughput (environment steps per second summed over seeds, compile time apart) and the
 full training configuration.
 
 Preset options (all optional): ``total_steps`` (int, replaces the thesis' budget),
@@ -211,6 +211,8 @@ def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: 
         "|---|---|" + "---|" * len(algorithms),
     ]
     for s in settings:
+        if not any(v is not None for v in randoms[s]):
+            continue  # records from before random_return was measured
         rand = float(np.mean([v for v in randoms[s] if v is not None]))
         measured = {a: float(np.mean([m["return"] for m in by[(s, a)]])) for a in algorithms if (s, a) in by}
         published = {a: suite.published_value(a, s, "default") for a in algorithms}
