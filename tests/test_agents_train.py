@@ -122,5 +122,7 @@ def test_mujoco_settings_are_rl_zoo_defaults_with_normalisation():
     assert (c.env, c.total_steps, c.n_envs, c.n_steps, c.batch_size, c.n_epochs) == ("Hopper-v5", 1_000_000, 1, 2048, 64, 10)
     assert (c.gamma, c.gae_lambda, c.learning_rate, c.clip_range, c.ent_coef) == (0.99, 0.95, 3e-4, 0.2, 0.0)
     assert c.normalize_obs and not setting_config("ppo", "cartpole").normalize_obs
+    for algorithm in ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac"):  # every agent has a valid config
+        assert setting_config(algorithm, "reacher").validate().rollout_size == 2048
     env, params = registry.make(c.env)
     assert type(env).__name__ == "Hopper" and params.max_steps == 1000
