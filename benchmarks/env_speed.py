@@ -133,6 +133,14 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds)
 
 
+def _si(x: float) -> str:
+    """3 significant digits with a k / M suffix: 26.6, 9.41k, 1.25M."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if x >= scale:
+            return f"{x / scale:.3g}{suffix}"
+    return f"{x:.3g}"
+
+
 def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) -> str:
     """Rows: environments; columns: batch sizes; cells: million steps/s (compile seconds)."""
     batches = sorted({batch_size(r["variant"]) for r in records})
@@ -143,8 +151,8 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         "",
         suite.description,
         "",
-        "Million environment steps per second (compile seconds in brackets), one run of the",
-        "CLI on the device in results.json; run time is the median of the preset's repeats.",
+        "Environment steps per second, k = 1e3, M = 1e6 (compile seconds in brackets), one run",
+        "of the CLI on the device in results.json; run time is the median of the preset's repeats.",
         "",
         "| environment | " + " | ".join(f"batch {b}" for b in batches) + " |",
         "|---|" + "---|" * len(batches),
@@ -154,7 +162,7 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         for b in batches:
             r = cell.get((s, b))
             cells.append("-" if r is None else
-                         f"{r['metrics']['steps_per_second'] / 1e6:.2f} ({r['compile_seconds']:.1f})")
+                         f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     mjx = [s for s in settings if s.startswith("mjx-")]
     if mjx:
