@@ -174,3 +174,40 @@ def test_cli_list_shows_suites_and_presets():
     r = _cli("list")
     assert r.returncode == 0, r.stderr
     assert "env-speed [default]" in r.stdout and "smoke:" in r.stdout
+
+
+PLANNER_SUITE = """
+name = "resume-keys"
+module = "jaxplan.planners.suite"
+[table]
+metric = "success"
+[presets.smoke]
+seeds = 2
+algorithms = ["vin", "calvin"]
+settings = ["fully-observable"]
+variants = ["standard"]
+[presets.smoke.options]
+epochs = 2
+[presets.smoke.options.calvin]
+iterations = ITERATIONS
+"""
+
+
+def test_resume_keys_follow_each_configurations_own_options(tmp_path):
+    """Editing one planner's sub-table changes that planner's resume key only; a change of
+    the shared options or of the seeds changes every key."""
+    from jaxplan.planners import suite as module
+    from jaxplan.runner.bench import configuration_key
+
+    def keys(iterations=40, epochs=2, seeds=None):
+        p = tmp_path / f"s{iterations}-{epochs}.toml"
+        p.write_text(PLANNER_SUITE.replace("ITERATIONS", str(iterations)).replace("epochs = 2", f"epochs = {epochs}"))
+        s = load_suite_file(p)
+        return {c.algorithm: configuration_key(module, c) for c in s.configurations(s.presets["smoke"], seeds)}
+
+    base = keys()
+    assert keys() == base and base["vin"] != base["calvin"]
+    other = keys(iterations=30)
+    assert other["vin"] == base["vin"] and other["calvin"] != base["calvin"]
+    assert all(keys(epochs=3)[a] != base[a] for a in base)
+    assert all(keys(seeds=(0, 1, 2))[a] != base[a] for a in base)

@@ -105,6 +105,13 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
     return merged
 
 
+def resume_options(cfg: Configuration) -> dict[str, Any]:
+    """What a configuration runs with (the runner's resume key): the preset options with the
+    setting's and planner's sub-tables applied, so editing one planner's options redoes
+    only that planner's configurations."""
+    return _options_for(cfg)
+
+
 def planner_config(cfg: Configuration) -> tuple[tr.PlannerConfig, dict[str, int]]:
     """(PlannerConfig, data sizes) of a configuration."""
     if cfg.algorithm not in ALGORITHMS or cfg.setting not in SETTINGS or cfg.variant not in VARIANTS:

@@ -29,6 +29,15 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("JAXPLAN_CACHE", Path.home() / ".cache" / "jaxplan"))
 
 
+def configuration_key(module: Any, cfg: Configuration) -> str:
+    """The resume key of ``cfg``: its label and seeds with the options it runs with, as the
+    suite module resolves them (``resume_options(cfg)``, e.g. a planner's own sub-tables
+    applied) or else the preset's whole options table."""
+    resolve = getattr(module, "resume_options", None)
+    options = resolve(cfg) if callable(resolve) else cfg.options
+    return res.configuration_key(cfg.label, {"seeds": list(cfg.seeds), "options": options})
+
+
 def output_dir(out: Path, suite: Suite, preset: str) -> Path:
     """OUT/SUITE, or OUT/SUITE/SUBFOLDER for a preset with one (the smoke preset: smoke/)."""
     p = suite.presets.get(preset)
@@ -146,11 +155,13 @@ def run_suite(
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     ctx = Context(out_dir=out_dir, cache_dir=cache, log=log)
     seeds_used = configs[0].seeds
-    fp = res.fingerprint(suite.path.read_text(), preset_name, seeds_used)
+    fp = res.fingerprint(preset_name, seeds_used)
     partial = res.PartialRun(out_dir, preset_name, fp)
+    keys = {c.label: configuration_key(module, c) for c in configs}
     if fresh:
         partial.clear()
         partial.done = {}
+    partial.keep_matching(keys)
     prov = provenance(argv)
     t_start = time.perf_counter()
     n = len(configs)
@@ -174,6 +185,7 @@ def run_suite(
             "run_seconds": float(result.run_seconds),
             "wall_seconds": wall,
             "extras": result.extras,
+            "key": keys[cfg.label],
         }
         partial.add(cfg.label, entry)
         log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "

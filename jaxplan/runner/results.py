@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: partial runs keyed per configuration
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -66,16 +66,24 @@ def to_json(obj: Any) -> str:
     return json.dumps(_clean(obj), indent=1, sort_keys=False) + "\n"
 
 
-def fingerprint(suite_file_text: str, preset: str, seeds: Sequence[int]) -> str:
-    """Identifies what a partial run was computing: resuming is only allowed when it matches."""
+def fingerprint(preset: str, seeds: Sequence[int]) -> str:
+    """Identifies the sweep a partial run belongs to (format, preset, seeds)."""
     h = hashlib.sha256()
-    h.update(f"{FORMAT_VERSION}|{preset}|{list(seeds)}|".encode())
-    h.update(suite_file_text.encode())
+    h.update(f"{FORMAT_VERSION}|{preset}|{list(seeds)}".encode())
     return h.hexdigest()[:16]
 
 
+def configuration_key(label: str, options: Mapping[str, Any]) -> str:
+    """Identifies what one configuration computes: its label and the options it runs with.
+    A finished configuration is resumed only under the same key, so editing one planner's
+    options in a suite file redoes that planner's configurations and no others."""
+    text = json.dumps({"label": label, "options": options}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 class PartialRun:
-    """Finished configurations of an interrupted sweep, kept beside the results."""
+    """Finished configurations of an interrupted sweep, kept beside the results; each entry
+    carries its ``configuration_key``."""
 
     def __init__(self, out_dir: Path, preset: str, fp: str):
         self.path = out_dir / f".partial-{preset}.json"
@@ -88,6 +96,11 @@ class PartialRun:
                 data = {}
             if data.get("fingerprint") == fp:
                 self.done = data.get("configurations", {})
+
+    def keep_matching(self, keys: Mapping[str, str]) -> None:
+        """Forget finished configurations whose key differs from ``keys[label]`` (or that
+        the sweep no longer has)."""
+        self.done = {label: e for label, e in self.done.items() if e.get("key") == keys.get(label)}
 
     def add(self, label: str, entry: Mapping[str, Any]) -> None:
         self.done[label] = dict(entry)
