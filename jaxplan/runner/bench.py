@@ -108,6 +108,8 @@ def generic_table(records: list[dict[str, Any]], suite: Suite, preset: str) -> s
         "",
         suite.description,
         "",
+        *([f"Preset `{preset}`: {suite.presets[preset].description}.", ""]
+          if preset in suite.presets and suite.presets[preset].description else []),
         "Measured: mean +- std over seeds, from this run (see results.json for provenance). "
         "Published: the thesis' number where it has one; it is not a measurement of this code.",
         "",
