@@ -53,8 +53,11 @@ def observation_checksum(obs: Any) -> jax.Array:
     return sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree.leaves(obs))
 
 
-def make_rollout(env: Any, params: Any, batch: int, steps: int):
-    """train(key) -> totals of a random-policy rollout of ``batch`` envs for ``steps`` steps."""
+def make_rollout(env: Any, params: Any, batch: int, steps: int, consume_obs: bool = True):
+    """train(key) -> totals of a random-policy rollout of ``batch`` envs for ``steps`` steps.
+
+    ``consume_obs=False`` leaves the observation out of the outputs, so XLA drops its
+    construction (benchmarks/profile_po_step.py times the step that way too)."""
     space = env.action_space(params)
 
     def sample_actions(key: jax.Array) -> jax.Array:
@@ -73,7 +76,8 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int):
             obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_step, batch), state, actions, params
             )
-            return (state, key), (reward.sum(), (terminated | truncated).sum(), observation_checksum(obs))
+            checksum = observation_checksum(obs) if consume_obs else jnp.zeros(())
+            return (state, key), (reward.sum(), (terminated | truncated).sum(), checksum)
 
         _, (rewards, ends, checksums) = jax.lax.scan(body, (state, k_run), None, length=steps)
         return {"reward_sum": rewards.sum(), "episodes": ends.sum(), "observation_checksum": checksums.sum()}

@@ -72,6 +72,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from benchmarks.env_speed import make_rollout
 from envs import grid
 from envs.navigation import draw_index
 from envs.registry import make
@@ -105,34 +106,14 @@ PIECES: dict[str, str] = {
 }
 
 
-def _obs_rollout(env: Any, params: Any, batch: int, steps: int, consume_obs: bool = True) -> Callable:
-    """env-speed's program (``benchmarks.env_speed.make_rollout``, which sums the observation
-    into its outputs); with ``consume_obs=False`` the observation is dropped, so XLA removes
-    its construction (what the "obs dropped" rows time)."""
-    n = env.action_space(params).n
-
-    def rollout(key):
-        k_reset, k_run = jax.random.split(key)
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch), params)
-
-        def body(carry, _):
-            state, key = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            actions = jax.random.randint(k_act, (batch,), 0, n)
-            obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_step, batch), state, actions, params
-            )
-            checksum = obs["map"].sum() + obs["pose"].sum() if consume_obs else jnp.zeros(())
-            return (state, key), (reward.sum(), checksum)
-
-        _, (rewards, obs_sum) = jax.lax.scan(body, (state, k_run), None, length=steps)
-        return {"reward_sum": rewards.sum(), "obs_sum": obs_sum.sum()}
-
-    return rollout
+def _obs_rollout(env: Any, params: Any, batch: int, steps: int) -> Callable:
+    """env-speed's program (``benchmarks.env_speed.make_rollout``), observation consumed."""
+    return make_rollout(env, params, batch, steps, consume_obs=True)
 
 
 def _dropped_rollout(env: Any, params: Any, batch: int, steps: int) -> Callable:
-    return _obs_rollout(env, params, batch, steps, consume_obs=False)
+    """The same program with the observation dropped (what the "obs dropped" rows time)."""
+    return make_rollout(env, params, batch, steps, consume_obs=False)
 
 
 def _piece_rollout(init: Callable, piece: Callable, batch: int, steps: int, n_actions: int) -> Callable:
