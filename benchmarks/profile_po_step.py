@@ -375,7 +375,7 @@ def conclusion(results: dict[str, dict[str, dict[str, Any]]], big: int) -> list[
         f"The wrapped step runs _look twice per step (in step and in the every-step reset)."
     )
     lines.append(
-        f"Consuming the observation (which the env-speed harness drops, so XLA removes it) "
+        f"Consuming the observation (env-speed now does; with it dropped XLA removes its construction) "
         f"raises the wrapped PO step to {share(per['full_po_obs'])} "
         f"(observation alone, net of harness: {share(per['observation_po'] - h)}); "
         f"FO with observation: {share(per['full_fo_obs'])}."
