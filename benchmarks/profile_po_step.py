@@ -38,6 +38,11 @@ environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.v
 - ``observation_po``: ``NavigationEnv._observation`` (unpacking the seen rows into the
   (H, W, 3) float map), consumed.
 
+Loop rule: every piece runs the environments with ``loop_rule="revisit"`` (the bit-set
+rule that was the default when this profile was written; ``loop_check`` is its
+bookkeeping). The default rule is now "repeat" (a pose path per env and a scan of it per
+step), so ``full_po`` here is not env-speed's current program.
+
 Inputs that the pieces need besides the action (a position, a level) are drawn at random
 per step, never carried unchanged, so XLA cannot hoist a piece out of the loop.
 
@@ -82,6 +87,7 @@ from jaxplan.runner.provenance import provenance
 from jaxplan.runner.results import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
+LOOP_RULE = "revisit"  # the rule every piece runs with (module docstring)
 
 # piece -> description (table order)
 PIECES: dict[str, str] = {
@@ -151,9 +157,9 @@ def _rand_pos(key: jax.Array, H: int, W: int, num_levels: int = 1) -> tuple[jax.
 
 def build_pieces(batch: int, steps: int) -> dict[str, tuple[Callable, Callable, Callable]]:
     """piece -> (rollout(key) for timing, init(keys) -> batched carry, per-env piece(carry, key, action))."""
-    env_po, params_po = make("MazePartial-v0")
-    _, params_po_noloop = make("MazePartial-v0", loop_detection=False)
-    env_fo, params_fo = make("Maze-v0")
+    env_po, params_po = make("MazePartial-v0", loop_rule=LOOP_RULE)
+    _, params_po_noloop = make("MazePartial-v0", loop_detection=False, loop_rule=LOOP_RULE)
+    env_fo, params_fo = make("Maze-v0", loop_rule=LOOP_RULE)
     _, H, W = params_po.walls.shape
     R = params_po.view_radius
     n = env_po.num_actions

@@ -18,11 +18,20 @@ across a blocked corner; the agent does not move), on a disabled action (backwar
 loop; ``truncated`` when ``max_steps`` steps have been taken without termination. Reward 0
 otherwise. Out-of-range action indices count as illegal moves.
 
-Loop: the agent arrives at a pose it has occupied before without any new cell having been
-seen since that visit; the observation (map, pose) is then identical to the one at that
-visit, so a deterministic policy of the observation would cycle forever. Fully observable:
-any revisit. State: one bit per pose, the set of poses visited since a new cell was last
-seen (cleared, except the current pose, whenever the view grows), O(8 H W) bits.
+Loop (``loop_rule``, planners.md "a loop (the same pose sequence repeating)"):
+
+- ``"repeat"`` (default; the CALVIN reference's ``check_repeat`` with offset 5): after a
+  move or turn to pose p_n (path p_0..p_n, p_0 the start), let r >= 5 be the smallest
+  distance with p_{n-r} = p_n; a loop when the path has more than 10 poses, such an r
+  exists, and the last r poses equal the r before them (p_{n-j} = p_{n-r-j}, j < r): the
+  agent has gone round the same cycle twice (an oscillation of period q < 5 is caught once
+  it has run 2 r steps, r the first multiple of q >= 5). A planner that warm-starts its
+  value map can leave a pose it revisits, so a single revisit does not end the episode.
+  State: the path as pose indices o*H*W + r*W + c, (max_steps + 1,) int16.
+- ``"revisit"`` (cheaper, stricter): the agent arrives at a pose it has occupied before
+  without any new cell having been seen since that visit (the observation is then the one
+  at that visit). Fully observable: any revisit. State: one bit per pose, the poses visited
+  since a new cell was last seen, O(8 H W) bits.
 
 ``info["failure"]`` codes (``FAILURE_*``): 0 none (running or success), 1 done away from
 the target, 2 illegal move, 3 disabled action, 4 loop, 5 time limit (truncated).
@@ -64,6 +73,9 @@ FAILURE_LOOP = 4
 FAILURE_TIME_LIMIT = 5
 FAILURE_NAMES = ("none", "false_done", "illegal_move", "disabled_action", "loop", "time_limit")
 
+LOOP_RULES = ("repeat", "revisit")
+REPEAT_OFFSET = 5  # check_repeat's offset: cycles shorter than this are caught as multiples
+
 DEFAULT_MAX_STEPS = {FULLY_OBSERVABLE: 200, PARTIALLY_OBSERVABLE: 500, EMBODIED: 500}
 
 
@@ -99,6 +111,22 @@ def _bit(word: jax.Array, index: jax.Array) -> jax.Array:
     return (jnp.right_shift(word, jnp.asarray(index).astype(jnp.uint32)) & jnp.uint32(1)) != 0
 
 
+def repeats_cycle(path: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) -> jax.Array:
+    """The "repeat" loop rule on the path p_0..p_n (``path[:n + 1]``; later entries ignored):
+    with r >= offset the smallest distance such that p_{n-r} = p_n, true iff n + 1 > 2 offset,
+    such an r exists, 2 r <= n + 1, and p_{n-j} = p_{n-r-j} for j < r. Vectorised over the
+    buffer (two compares and one gather of its length), no loop."""
+    positions = jnp.arange(path.shape[0])
+    current = path[n]
+    earlier = (path == current) & (positions <= n - offset)
+    last = jnp.max(jnp.where(earlier, positions, -1))
+    r = n - last
+    shifted = path[jnp.clip(positions - r, 0, path.shape[0] - 1)]
+    window = (positions > n - r) & (positions <= n)
+    same = jnp.all((path == shifted) | ~window)
+    return (n + 1 > 2 * offset) & (last >= 0) & (2 * r <= n + 1) & same
+
+
 @struct.dataclass(kw_only=True)
 class NavigationParams(EnvParams):
     """A level bank and the episode rules (build it with ``NavigationEnv.make_params``).
@@ -107,7 +135,8 @@ class NavigationParams(EnvParams):
     embodied mode; target (N, 2); wall_rows (N, H + 2R) uint32, the same walls padded by R
     wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these, so
     change levels through ``make_params``, not ``replace(walls=...)``). Static: ``max_steps``
-    (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``.
+    (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``,
+    ``loop_rule`` (``LOOP_RULES``, module docstring).
     """
 
     walls: jax.Array
@@ -117,6 +146,7 @@ class NavigationParams(EnvParams):
     view_radius: int = struct.field(pytree_node=False, default=DEFAULT_RADIUS)
     backward_enabled: bool = struct.field(pytree_node=False, default=False)
     loop_detection: bool = struct.field(pytree_node=False, default=True)
+    loop_rule: str = struct.field(pytree_node=False, default="repeat")
 
     @property
     def num_levels(self) -> int:
@@ -125,14 +155,17 @@ class NavigationParams(EnvParams):
 
 @struct.dataclass
 class NavigationState:
-    """level: bank index; pose: (r, c) or (o, r, c); time: steps taken; visited: uint32
-    words, bit o*H*W + r*W + c set for the poses visited since the view last grew; seen:
-    (H + 2R,) uint32 bit-packed seen map (bit c + R of word r + R), None if fully observable."""
+    """level: bank index; pose: (r, c) or (o, r, c); time: steps taken; visited (loop rule
+    "revisit"): uint32 words, bit o*H*W + r*W + c set for the poses visited since the view
+    last grew; path (loop rule "repeat"): (max_steps + 1,) int16, pose index o*H*W + r*W + c
+    after t steps at t (later entries stale); seen: (H + 2R,) uint32 bit-packed seen map (bit
+    c + R of word r + R), None if fully observable."""
 
     level: jax.Array
     pose: jax.Array
     time: jax.Array
-    visited: jax.Array
+    visited: Optional[jax.Array] = None
+    path: Optional[jax.Array] = None
     seen: Optional[jax.Array] = None
 
 
@@ -174,6 +207,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         backward_enabled: bool = False,
         loop_detection: bool = True,
         view_radius: int = DEFAULT_RADIUS,
+        loop_rule: str = "repeat",
     ) -> NavigationParams:
         """Params from any struct with fields walls (N,H,W), start (N,2|3), target (N,2)
         (e.g. ``envs.datasets.sample_tasks``); one level (H,W), (2|3,), (2,) is also taken."""
@@ -191,15 +225,22 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             )
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
+        if loop_rule not in LOOP_RULES:
+            raise ConfigError(f"unknown loop_rule {loop_rule!r}; allowed: {', '.join(LOOP_RULES)}")
+        steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
+        poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
+        if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:
+            raise ValueError(f"loop_rule 'repeat' stores poses as int16: {poses} poses is too many; use 'revisit'")
         return NavigationParams(
             walls=walls,
             start=start,
             target=target,
             wall_rows=pack_rows(walls, view_radius),
-            max_steps=int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps),
+            max_steps=steps,
             view_radius=int(view_radius),
             backward_enabled=bool(backward_enabled),
             loop_detection=bool(loop_detection),
+            loop_rule=loop_rule,
         )
 
     @property
@@ -298,8 +339,14 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if self.partial:
             empty = jnp.zeros((H + 2 * params.view_radius,), jnp.uint32)
             seen, _ = self._look(params, level, empty, pose[-2:])
-        visited = self._pose_bits(pose, H, W)
-        state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, seen=seen)
+        visited = path = None
+        if params.loop_rule == "revisit":
+            visited = self._pose_bits(pose, H, W)
+        else:
+            index = self._pose_index(pose, H, W).astype(jnp.int16)
+            path = jnp.zeros((params.max_steps + 1,), jnp.int16).at[0].set(index)
+        state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, path=path,
+                                seen=seen)
         return self._observation(state, params), state
 
     def step(
@@ -337,15 +384,21 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         # Materialise the new pose (a gather is a fusion root): otherwise XLA re-derives the
         # whole transition in every fusion over the visited words (once per word).
         new_pose = jnp.stack([state.pose, new_pose])[acts.astype(jnp.int32)]
-        seen, visited = state.seen, state.visited
-        pose_bits = self._pose_bits(new_pose, H, W)
+        seen, visited, path = state.seen, state.visited, state.path
         index = self._pose_index(new_pose, H, W)
-        revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
+        if params.loop_rule == "revisit":
+            revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
         if self.partial:
             seen, grew = self._look(params, state.level, seen, new_pos)
-            revisit = revisit & ~grew
-            visited = jnp.where(grew, jnp.zeros_like(visited), visited)
-        visited = visited | pose_bits
+            if params.loop_rule == "revisit":
+                revisit = revisit & ~grew
+                visited = jnp.where(grew, jnp.zeros_like(visited), visited)
+        if params.loop_rule == "revisit":
+            visited = visited | self._pose_bits(new_pose, H, W)
+        else:
+            n = jnp.minimum(state.time + 1, params.max_steps)
+            path = path.at[n].set(index.astype(jnp.int16))
+            revisit = repeats_cycle(path, n)
         loop = (acts & revisit) if params.loop_detection else jnp.zeros((), bool)
 
         success = is_done & jnp.all(pos == params.target[state.level])
@@ -358,7 +411,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             FAILURE_NONE,
         ).astype(jnp.int32)
 
-        new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, seen=seen)
+        new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, path=path, seen=seen)
         info = {"success": success, "failure": failure}
         return self._observation(new_state, params), new_state, success.astype(jnp.float32), terminated, truncated, info
 

@@ -297,7 +297,7 @@ def test_success_false_done_and_wall(mode: str) -> None:
 
 def test_loop_fully_observable_is_any_revisit() -> None:
     env = ENVS[FULLY_OBSERVABLE]
-    params = one_level(env, corridor(), (1, 1), (1, 7))
+    params = one_level(env, corridor(), (1, 1), (1, 7), loop_rule="revisit")
     out = run_actions(env, params, [RIGHT, LEFT])
     assert not out[0][3] and out[1][3] and out[1][5]["failure"] == nav.FAILURE_LOOP
     np.testing.assert_array_equal(np.asarray(out[1][0]["pose"]), (1, 1))  # the agent did move back
@@ -315,7 +315,7 @@ def test_loop_partially_observable_needs_no_new_cells_since_the_visit(mode: str)
         actions = fwd + turn + fwd + turn + fwd
     else:
         start, actions = (1, 1), [RIGHT, LEFT, RIGHT]
-    params = one_level(env, corridor(), start, (1, 7))
+    params = one_level(env, corridor(), start, (1, 7), loop_rule="revisit")
     out = run_actions(env, params, actions)
     ends = [o[3] for o in out]
     assert ends == [False] * (len(actions) - 1) + [True]
@@ -324,9 +324,51 @@ def test_loop_partially_observable_needs_no_new_cells_since_the_visit(mode: str)
 
 def test_turning_in_place_eight_times_is_a_loop() -> None:
     env = ENVS[EMBODIED]
-    params = one_level(env, corridor(), (0, 1, 3), (1, 7))
+    params = one_level(env, corridor(), (0, 1, 3), (1, 7), loop_rule="revisit")
     out = run_actions(env, params, [grid.EMBODIED_TURN_RIGHT] * 8)
     assert [o[3] for o in out] == [False] * 7 + [True] and out[-1][5]["failure"] == nav.FAILURE_LOOP
+
+
+def reference_check_repeat(path: list, offset: int = 5) -> bool:
+    """The CALVIN reference's repeat test (planners.md), on a Python list of poses: the
+    current pose at distance r >= offset (the nearest such), and the last r poses equal to
+    the r before them."""
+    rev = list(reversed(path))
+    if len(rev) > 2 * offset and rev[0] in rev[offset:]:
+        r = rev[offset:].index(rev[0]) + offset
+        return rev[:r] == rev[r : 2 * r]
+    return False
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_repeat_rule_is_the_default(mode: str) -> None:
+    params = one_level(ENVS[mode], corridor(), (2, 1, 1) if mode == EMBODIED else (1, 1), (1, 7))
+    assert params.loop_rule == "repeat" and params.loop_detection
+
+
+def test_unknown_loop_rule_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="loop_rule"):
+        one_level(ENVS[FULLY_OBSERVABLE], corridor(), (1, 1), (1, 7), loop_rule="cycle")
+
+
+def test_repeat_rule_ends_an_oscillation_after_two_cycles_of_six() -> None:
+    """Right/left from (1, 1): the path alternates A, B, ...; the nearest earlier A at
+    distance >= 5 is 6 back, so the loop is declared once 12 poses repeat: at step 11."""
+    env = ENVS[FULLY_OBSERVABLE]
+    params = one_level(env, corridor(), (1, 1), (1, 7))
+    out = run_actions(env, params, [RIGHT, LEFT] * 7)
+    ends = [o[3] for o in out]
+    assert ends.index(True) == 10 and out[10][5]["failure"] == nav.FAILURE_LOOP
+    path = [(1, 1)] + [tuple(int(v) for v in o[0]["pose"]) for o in out[:11]]
+    assert reference_check_repeat(path) and not any(reference_check_repeat(path[: t + 1]) for t in range(11))
+
+
+def test_repeat_rule_does_not_end_a_single_revisit() -> None:
+    """Right, left: back at the start (the "revisit" rule's loop) but no repeated cycle."""
+    env = ENVS[FULLY_OBSERVABLE]
+    params = one_level(env, corridor(), (1, 1), (1, 7))
+    out = run_actions(env, params, [RIGHT, LEFT, RIGHT, RIGHT, RIGHT])
+    assert not any(o[3] for o in out)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -343,8 +385,12 @@ def test_max_steps_truncates(mode: str) -> None:
 # ----------------------------------------------------------------------------- episodes
 
 
-def _random_legal_episode(env: NavigationEnv, params, walls: np.ndarray, rng: np.random.Generator, steps: int):
-    """Observations and step outputs of an episode of random legal, non-done actions."""
+def _random_legal_episode(
+    env: NavigationEnv, params, walls: np.ndarray, rng: np.random.Generator, steps: int, sticky: float = 0.0
+):
+    """Observations and step outputs of an episode of random legal, non-done actions; with
+    probability ``sticky`` a step undoes the previous move (2D) or repeats the last turn
+    (embodied) where that is legal, so that cycles of several lengths occur."""
     step = STEP[env.mode]
     obs, state = RESET[env.mode](KEY, params)
     legal = np.asarray(grid.legal_moves(jnp.asarray(walls)))
@@ -359,6 +405,10 @@ def _random_legal_episode(env: NavigationEnv, params, walls: np.ndarray, rng: np
         else:
             options = [a for a in range(grid.NUM_MOVES) if legal[a, pose[0], pose[1]]]
         action = options[rng.integers(len(options))]
+        if outputs and rng.random() < sticky:  # undo the last move / repeat the last action
+            back = previous if env.embodied else (previous + 4) % grid.NUM_MOVES
+            action = back if back in options else action
+        previous = action
         obs, state, _, terminated, truncated, info = step(KEY, state, jnp.int32(action), params)
         history.append((np.asarray(obs["pose"]), np.asarray(obs["map"])))
         outputs.append((bool(terminated), int(info["failure"])))
@@ -377,13 +427,33 @@ def test_loop_flag_is_a_repeated_observation(seed: int, mode: str) -> None:
     walls[1:-1, 1:-1] &= rng.random((7, 7)) < 0.7  # open up some loops in the maze
     env = ENVS[mode]
     levels = bank(walls[None], rng, embodied=mode == EMBODIED)
-    params = env.make_params(levels)
+    params = env.make_params(levels, loop_rule="revisit")
     history, outputs = _random_legal_episode(env, params, walls, rng, steps=80)
     for t, (terminated, failure) in enumerate(outputs):
         pose, seen_map = history[t + 1]
         repeated = any(np.array_equal(pose, p) and np.array_equal(seen_map, m) for p, m in history[: t + 1])
         assert terminated == repeated, (t, pose)
         assert failure == (nav.FAILURE_LOOP if repeated else nav.FAILURE_NONE)
+
+
+@settings(deadline=None, max_examples=10)
+@given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from(MODES))
+def test_repeat_flag_matches_the_reference_check(seed: int, mode: str) -> None:
+    """Independent reference: with legal actions only (biased to go back and forth, so
+    cycles happen), the episode ends exactly when the reference's check_repeat on the pose
+    path so far is true."""
+    rng = np.random.default_rng(seed)
+    walls = dfs_maze(rng, 3)
+    env = ENVS[mode]
+    levels = bank(walls[None], rng, embodied=mode == EMBODIED)
+    params = env.make_params(levels, max_steps=120)
+    history, outputs = _random_legal_episode(env, params, walls, rng, steps=120, sticky=0.9)
+    path = [tuple(int(v) for v in history[0][0])]
+    for t, (terminated, failure) in enumerate(outputs):
+        path.append(tuple(int(v) for v in history[t + 1][0]))
+        expected = reference_check_repeat(path)
+        assert terminated == expected, (t, path[-12:])
+        assert failure == (nav.FAILURE_LOOP if expected else nav.FAILURE_NONE)
 
 
 @settings(deadline=None, max_examples=10)

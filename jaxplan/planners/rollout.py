@@ -4,7 +4,8 @@ At every step the plan is recomputed from the observation map so far; V is warm-
 from the previous step's V (reset at the start of each episode; GPPN has no V), and the
 agent takes the action with the highest score at its pose. Episodes run in
 ``envs.navigation.NavigationEnv``, which ends them on done, an illegal or disabled action, a
-loop, or its step limit. One ``lax.while_loop`` per batch of levels (vmapped over levels),
+loop (its default rule, the reference's: the same cycle of poses twice in a row), or its
+step limit. One ``lax.while_loop`` per batch of levels (vmapped over levels),
 stopping when every episode in the batch has ended; trajectories go to fixed-size buffers.
 """
 
