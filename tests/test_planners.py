@@ -487,3 +487,25 @@ def test_success_and_spl():
     # Starting at the target: done at once is optimal (0 / 0 counts as 1).
     at_target = ro.replace(steps=jnp.array([1, 1, 1]))
     np.testing.assert_allclose(success_and_spl(at_target, jnp.zeros(3))[1], [1.0, 1.0, 0.0])
+
+
+@pytest.mark.parametrize("kernel_size,channels_out", [(9, 1), (7, 1), (5, 3), (9, 2)])
+def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out):
+    """The planners' conv2d (shifted slices; for large one-output kernels, channels first
+    then a shifted sum with a hand-written transpose) equals lax.conv_general_dilated with
+    SAME padding, and so do its gradients with respect to input and kernel."""
+    from jaxplan.planners.models import conv2d
+
+    rng = np.random.default_rng(kernel_size * 10 + channels_out)
+    x = jnp.asarray(rng.normal(size=(3, 11, 13, 4)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(kernel_size, kernel_size, 4, channels_out)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(3, 11, 13, channels_out)), jnp.float32)
+
+    def reference(x, k):
+        return jax.lax.conv_general_dilated(x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    np.testing.assert_allclose(conv2d(x, k), reference(x, k), rtol=1e-5, atol=1e-4)
+    ours = jax.grad(lambda x, k: jnp.sum(w * conv2d(x, k)), argnums=(0, 1))(x, k)
+    theirs = jax.grad(lambda x, k: jnp.sum(w * reference(x, k)), argnums=(0, 1))(x, k)
+    for a, b in zip(ours, theirs):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)

@@ -14,6 +14,8 @@ Q, as in the CALVIN reference code, for all three planners.
 
 from __future__ import annotations
 
+from functools import partial
+
 from typing import Optional
 
 import flax.linen as nn
@@ -52,12 +54,19 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """'SAME' (zero padded) cross-correlation, x (B, H, W, C), kernel (kh, kw, C, F):
     y[b, r, c] = sum_{i, j} x[b, r + i - kh//2, c + j - kw//2] @ kernel[i, j].
 
-    Up to 5x5 kernels it is written as a sum of shifted slices times small matrices, which
-    XLA on CPU runs and differentiates several times faster than its generic convolution at
-    the tiny channel counts of the planning loops (measured: VIN's backward pass); larger
-    kernels (GPPN's 9x9) use ``lax.conv_general_dilated``, faster there.
+    Kernels larger than 3x3 with one output channel (GPPN's 9x9 and 5x5 input maps)
+    contract the channels first, then add shifted slices (``_shifted_sum``, which has its
+    own gradient): measured here (batch 32, hidden 16), GPPN's forward plus backward pass
+    took half the time it took with ``lax.conv_general_dilated`` (9x9) or with the shifted
+    slices times matrices below (5x5). Other kernels up to 5x5 are a sum of shifted slices
+    times small matrices, which XLA on CPU runs and differentiates several times faster
+    than its generic convolution at the tiny channel counts of the planning loops
+    (measured: VIN's backward pass); larger ones use ``lax.conv_general_dilated``.
     """
-    kh, kw, C, _ = kernel.shape
+    kh, kw, C, F = kernel.shape
+    if kh * kw > 9 and F == 1:
+        z = jnp.einsum("bhwc,dc->dbhw", x, kernel.reshape(kh * kw, C))
+        return _shifted_sum(z, kh, kw)[..., None]
     if kh * kw > 25:
         return jax.lax.conv_general_dilated(
             x, kernel, window_strides=(1, 1), padding="SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -70,6 +79,39 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
             term = window * kernel[i, j, 0] if C == 1 else window @ kernel[i, j]
             out = term if out is None else out + term
     return out
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _shifted_sum(z: jax.Array, kh: int, kw: int) -> jax.Array:
+    """y[b, r, c] = sum_{i, j} z[i kw + j, b, r + i - kh//2, c + j - kw//2] (zero outside the
+    map), z (kh kw, B, H, W). Its transpose, the gradient below, is the stack of dy shifted the
+    other way. With XLA's own transpose (a pad per offset, then their sum) GPPN's whole
+    gradient took 16.4 s instead of 0.20 s here (batch 32, hidden 16, 9x9)."""
+    _, _, H, W = z.shape
+    ph, pw = kh // 2, kw // 2
+    zp = jnp.pad(z, ((0, 0), (0, 0), (ph, ph), (pw, pw)))
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            term = zp[i * kw + j, :, i : i + H, j : j + W]
+            out = term if out is None else out + term
+    return out
+
+
+def _shifted_sum_fwd(z: jax.Array, kh: int, kw: int):
+    return _shifted_sum(z, kh, kw), None
+
+
+def _shifted_sum_bwd(kh: int, kw: int, _, dy: jax.Array):
+    """dz[i kw + j, b, s] = dy[b, s - (i - kh//2, j - kw//2)] (zero where that is off the map)."""
+    _, H, W = dy.shape
+    ph, pw = kh // 2, kw // 2
+    dyp = jnp.pad(dy, ((0, 0), (ph, ph), (pw, pw)))
+    return (jnp.stack([dyp[:, 2 * ph - i : 2 * ph - i + H, 2 * pw - j : 2 * pw - j + W]
+                       for i in range(kh) for j in range(kw)]),)
+
+
+_shifted_sum.defvjp(_shifted_sum_fwd, _shifted_sum_bwd)
 
 
 def conv2d_batch_last(x: jax.Array, kernel: jax.Array) -> jax.Array:
