@@ -115,13 +115,17 @@ def repeats_cycle(path: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) ->
     """The "repeat" loop rule on the path p_0..p_n (``path[:n + 1]``; later entries ignored):
     with r >= offset the smallest distance such that p_{n-r} = p_n, true iff n + 1 > 2 offset,
     such an r exists, 2 r <= n + 1, and p_{n-j} = p_{n-r-j} for j < r. Vectorised over the
-    buffer (two compares and one gather of its length), no loop."""
-    positions = jnp.arange(path.shape[0])
+    buffer (two compares and one shifted slice of its length), no loop."""
+    L = path.shape[0]
+    positions = jnp.arange(L)
     current = path[n]
     earlier = (path == current) & (positions <= n - offset)
     last = jnp.max(jnp.where(earlier, positions, -1))
     r = n - last
-    shifted = path[jnp.clip(positions - r, 0, path.shape[0] - 1)]
+    # shifted[q] = path[q - r]: one contiguous slice (a block copy under vmap, where an
+    # element-wise gather would cost a scalar load per entry)
+    padded = jnp.concatenate([jnp.zeros_like(path), path])
+    shifted = jax.lax.dynamic_slice(padded, (L - jnp.clip(r, 0, L),), (L,))
     window = (positions > n - r) & (positions <= n)
     same = jnp.all((path == shifted) | ~window)
     return (n + 1 > 2 * offset) & (last >= 0) & (2 * r <= n + 1) & same
