@@ -40,7 +40,7 @@ environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.v
 
 Loop rule: every piece runs the environments with ``loop_rule="revisit"`` (the bit-set
 rule that was the default when this profile was written; ``loop_check`` is its
-bookkeeping). The default rule is now "repeat" (a pose path per env and a scan of it per
+bookkeeping). The default rule is now "repeat" (a pose path per env and a pass over it per
 step), so ``full_po`` here is not env-speed's current program.
 
 Inputs that the pieces need besides the action (a position, a level) are drawn at random

@@ -15,7 +15,6 @@ Q, as in the CALVIN reference code, for all three planners.
 from __future__ import annotations
 
 from functools import partial
-
 from typing import Optional
 
 import flax.linen as nn
@@ -57,8 +56,8 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
     Kernels larger than 3x3 with one output channel (GPPN's 9x9 and 5x5 input maps)
     contract the channels first, then add shifted slices (``_shifted_sum``, which has its
     own gradient): measured here (batch 32, hidden 16), GPPN's forward plus backward pass
-    took half the time it took with ``lax.conv_general_dilated`` (9x9) or with the shifted
-    slices times matrices below (5x5). Other kernels up to 5x5 are a sum of shifted slices
+    took half the time or less than with ``lax.conv_general_dilated`` (9x9) or with the
+    shifted slices times matrices below (5x5). Other kernels up to 5x5 are a sum of shifted slices
     times small matrices, which XLA on CPU runs and differentiates several times faster
     than its generic convolution at the tiny channel counts of the planning loops
     (measured: VIN's backward pass); larger ones use ``lax.conv_general_dilated``.
