@@ -229,8 +229,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             )
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
-        if loop_rule not in LOOP_RULES:
-            raise ConfigError(f"unknown loop_rule {loop_rule!r}; allowed: {', '.join(LOOP_RULES)}")
+        self._checked_loop_rule(loop_rule)
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
         if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:
@@ -269,6 +268,14 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
     def _num_words(self, H: int, W: int) -> int:
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * H * W
         return -(-poses // ROW_BITS)
+
+    @staticmethod
+    def _checked_loop_rule(rule: str) -> str:
+        """``rule`` if it is one of ``LOOP_RULES`` (checked where it is used too: params changed
+        with ``replace(loop_rule=...)``, as ``envs.registry.make`` does, skip ``make_params``)."""
+        if rule not in LOOP_RULES:
+            raise ConfigError(f"unknown loop_rule {rule!r}; allowed: {', '.join(LOOP_RULES)}")
+        return rule
 
     def _pose_index(self, pose: jax.Array, H: int, W: int) -> jax.Array:
         """Bit index o*H*W + r*W + c of a pose in the visited set (o = 0 in the 2D modes)."""
@@ -344,7 +351,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             empty = jnp.zeros((H + 2 * params.view_radius,), jnp.uint32)
             seen, _ = self._look(params, level, empty, pose[-2:])
         visited = path = None
-        if params.loop_rule == "revisit":
+        if self._checked_loop_rule(params.loop_rule) == "revisit":
             visited = self._pose_bits(pose, H, W)
         else:
             index = self._pose_index(pose, H, W).astype(jnp.int16)
@@ -389,15 +396,15 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         # whole transition in every fusion over the visited words (once per word).
         new_pose = jnp.stack([state.pose, new_pose])[acts.astype(jnp.int32)]
         seen, visited, path = state.seen, state.visited, state.path
-        index = self._pose_index(new_pose, H, W)
-        if params.loop_rule == "revisit":
-            revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
+        grew = None
         if self.partial:
             seen, grew = self._look(params, state.level, seen, new_pos)
-            if params.loop_rule == "revisit":
+        index = self._pose_index(new_pose, H, W)
+        if self._checked_loop_rule(params.loop_rule) == "revisit":
+            revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
+            if grew is not None:
                 revisit = revisit & ~grew
                 visited = jnp.where(grew, jnp.zeros_like(visited), visited)
-        if params.loop_rule == "revisit":
             visited = visited | self._pose_bits(new_pose, H, W)
         else:
             n = jnp.minimum(state.time + 1, params.max_steps)

@@ -349,6 +349,12 @@ def test_repeat_rule_is_the_default(mode: str) -> None:
 def test_unknown_loop_rule_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="loop_rule"):
         one_level(ENVS[FULLY_OBSERVABLE], corridor(), (1, 1), (1, 7), loop_rule="cycle")
+    # params changed after make_params (envs.registry.make replaces static fields) are checked on use
+    from envs.registry import make
+
+    env, params = make("Maze-v0", loop_rule="cycle")
+    with pytest.raises(ConfigError, match="loop_rule"):
+        env.reset(KEY, params)
 
 
 def test_repeat_rule_ends_an_oscillation_after_two_cycles_of_six() -> None:
