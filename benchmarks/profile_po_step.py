@@ -35,7 +35,7 @@ environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.v
 - ``move``: ``NavigationEnv._is_legal`` for the drawn action's move;
 - ``loop_check``: the loop-detection bookkeeping of ``step`` (``_pose_index``,
   ``_pose_bits``, the revisit bit test, the or into the visited words);
-- ``observation_po``: ``NavigationEnv._observation`` (unpacking the seen rows into the
+- ``observation_po``: ``NavigationEnv.get_obs`` (unpacking the seen rows into the
   (H, W, 3) float map), consumed.
 
 Loop rule: every piece runs the environments with ``loop_rule="revisit"`` (the bit-set
@@ -220,7 +220,7 @@ def build_pieces(batch: int, steps: int) -> dict[str, tuple[Callable, Callable, 
         # Vary the state so the observation cannot be hoisted: a random pose and seen word.
         pose, _ = _rand_pos(key, H, W)
         state = state.replace(pose=pose, seen=state.seen ^ (pose[1] & 1).astype(jnp.uint32))
-        obs = env_po._observation(state, params_po)
+        obs = env_po.get_obs(state, params_po)
         return state, obs["map"].sum() + obs["pose"].sum()
 
     def split_piece(acc, key, action):

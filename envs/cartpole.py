@@ -23,7 +23,7 @@ F = +-10 N, total mass m = m_c + m_p and pole half length l::
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -66,6 +66,7 @@ class CartPole(Environment[CartPoleState, CartPoleParams]):
     """CartPole-v1 (Gymnasium 1.4): push the cart left (0) or right (1) to keep the pole up."""
 
     name = "CartPole-v1"
+    observation_from_state = True
 
     def __init__(self, max_steps: int = 500) -> None:
         self.max_steps = int(max_steps)
@@ -93,7 +94,8 @@ class CartPole(Environment[CartPoleState, CartPoleParams]):
         return self.get_obs(next_state), next_state, reward, terminated, truncated, {}
 
     @staticmethod
-    def get_obs(state: CartPoleState) -> jax.Array:
+    def get_obs(state: CartPoleState, params: Optional[CartPoleParams] = None) -> jax.Array:
+        """(x, x_dot, theta, theta_dot), float32 (``params`` unused)."""
         return jnp.stack([state.x, state.x_dot, state.theta, state.theta_dot]).astype(jnp.float32)
 
     def observation_space(self, params: CartPoleParams) -> Box:

@@ -55,6 +55,17 @@ class Environment(Generic[TState, TParams]):
     ) -> StepResult:
         raise NotImplementedError
 
+    #: True when ``get_obs(state, params)`` gives the observation of a state (gymnax's
+    #: ``get_obs``), exactly what ``reset`` and ``step`` return: ``envs.wrappers.AutoReset``
+    #: then builds one observation, from the state it keeps, instead of building the step's
+    #: and the reset's and selecting between them. Wrappers inherit False (the inner
+    #: environment's observation need not be the wrapper's).
+    observation_from_state: bool = False
+
+    def get_obs(self, state: TState, params: TParams) -> PyTree:
+        """The observation of ``state``, where ``observation_from_state`` is True."""
+        raise NotImplementedError
+
     def observation_space(self, params: TParams) -> Space:
         raise NotImplementedError
 

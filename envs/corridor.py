@@ -92,6 +92,7 @@ class Corridor(Environment[CorridorState, CorridorParams]):
     """
 
     name = "Corridor"
+    observation_from_state = True
 
     def __init__(self, length: int = 10, max_steps: int | None = None) -> None:
         if int(length) < 1:

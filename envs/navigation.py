@@ -176,6 +176,8 @@ class NavigationState:
 class NavigationEnv(Environment[NavigationState, NavigationParams]):
     """Grid navigation in one of ``MODES`` (module docstring)."""
 
+    observation_from_state = True
+
     def __init__(self, mode: str, render_scale: int = 16, default_num_levels: int = 1024):
         if mode not in MODES:
             raise ConfigError(f"unknown navigation mode {mode!r}; allowed: {', '.join(MODES)}")
@@ -329,7 +331,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         """(H, W) bool map of padded packed rows (the inverse of ``pack_rows``, cropped)."""
         return _bit(rows[R : R + H, None], jnp.arange(R, R + W, dtype=jnp.uint32)[None, :])
 
-    def _observation(self, state: NavigationState, params: NavigationParams) -> dict[str, jax.Array]:
+    def get_obs(self, state: NavigationState, params: NavigationParams) -> dict[str, jax.Array]:
+        """The observation of ``state`` (module docstring): what ``reset`` and ``step`` return."""
         walls = params.walls[state.level]
         target = params.target[state.level]
         H, W = walls.shape
@@ -358,7 +361,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             path = jnp.zeros((params.max_steps + 1,), jnp.int16).at[0].set(index)
         state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, path=path,
                                 seen=seen)
-        return self._observation(state, params), state
+        return self.get_obs(state, params), state
 
     def step(
         self, key: jax.Array, state: NavigationState, action: jax.Array, params: NavigationParams
@@ -424,7 +427,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
 
         new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, path=path, seen=seen)
         info = {"success": success, "failure": failure}
-        return self._observation(new_state, params), new_state, success.astype(jnp.float32), terminated, truncated, info
+        return self.get_obs(new_state, params), new_state, success.astype(jnp.float32), terminated, truncated, info
 
     # ----------------------------------------------------------------- rendering
     def seen_map(self, state: NavigationState, params: NavigationParams) -> np.ndarray:

@@ -11,6 +11,8 @@ Every environment's tests call ``check_env(env, params)``. It asserts that
   (batch shape under vmap); the info structure does not change between steps;
 * no recompilation across steps (a trace counter in each jitted function stays at 1);
 * the same keys give the same trajectories (the vmapped ``lax.scan`` rollout, run twice);
+* where the environment declares ``observation_from_state``, ``get_obs(state, params)``
+  equals the observation that ``reset`` and ``step`` return with that state;
 * optionally ``render`` gives a uint8 RGB image.
 """
 
@@ -110,8 +112,18 @@ def check_env(
 
     reset = _counted_jit(reset_single, counts, "reset")
     step = _counted_jit(step_single, counts, "step")
+    if env.observation_from_state:
+        get_obs = _counted_jit(lambda state: env.get_obs(state, params), counts, "get_obs")
+
+    def assert_obs_of_state(obs: Any, state: Any, where: str) -> None:
+        """``get_obs(state)`` is the observation returned (environments that declare it)."""
+        if env.observation_from_state:
+            for a, b in zip(jax.tree.leaves(get_obs(state)), jax.tree.leaves(obs), strict=True):
+                np.testing.assert_array_equal(a, b, err_msg=f"{where}: get_obs(state) differs from the observation")
+
     key, obs, state = reset(key)
     _assert_in_space(obs_space, gym_obs_space, obs, "reset obs")
+    assert_obs_of_state(obs, state, "reset")
     info_structure = None
     episodes_ended = 0
     for t in range(num_steps):
@@ -119,6 +131,7 @@ def check_env(
         where = f"step {t}"
         assert action_space.contains(action), f"{where}: sampled action {action} not in {action_space}"
         _assert_in_space(obs_space, gym_obs_space, obs, f"{where} obs")
+        assert_obs_of_state(obs, state, where)
         _assert_scalar_outputs(reward, terminated, truncated, (), where)
         assert isinstance(info, dict), f"{where}: info is {type(info)}, not a dict"
         structure = jax.tree.structure(info)
@@ -130,6 +143,7 @@ def check_env(
             episodes_ended += 1
             key, obs, state = reset(key)
             _assert_in_space(obs_space, gym_obs_space, obs, f"{where} reset obs")
+            assert_obs_of_state(obs, state, f"{where} reset")
 
     # ---- a batch: a lax.scan rollout with auto-reset, vmapped over keys, jitted once
     auto = AutoReset(env)

@@ -114,6 +114,12 @@ class AutoReset(Wrapper):
     * ``lazy=True``: compute the reset inside ``lax.cond(any(done), ...)``, which skips it
       on steps where no episode ends when the predicate is not batched (one environment
       under jit, or this wrapper outside an already-batched env). Results are identical.
+
+    When the environment's observation is a function of its state
+    (``env.observation_from_state``, gymnax's ``get_obs``), the non-lazy path selects the
+    state first and builds one observation from it, so a step builds the observation once
+    instead of twice plus a select (the step's own observation is then only computed if
+    ``info["final_observation"]`` is used). The outputs are the same either way.
     """
 
     def __init__(self, env: Environment, lazy: bool = False) -> None:
@@ -132,6 +138,11 @@ class AutoReset(Wrapper):
                 lambda: self.env.reset(reset_key, params),
                 lambda: (obs, next_state),
             )
+        elif self.env.observation_from_state:
+            _, reset_state = self.env.reset(reset_key, params)
+            state = tree_select(done, reset_state, next_state)
+            info = {**info, "final_observation": obs}
+            return self.env.get_obs(state, params), state, reward, terminated, truncated, info
         else:
             reset_obs, reset_state = self.env.reset(reset_key, params)
         info = {**info, "final_observation": obs}

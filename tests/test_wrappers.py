@@ -152,6 +152,41 @@ def test_stepping_never_generates_levels_and_lazy_agrees() -> None:
         np.testing.assert_array_equal(x, y)
 
 
+def _select_path(env: Environment) -> Environment:
+    """The same environment with ``observation_from_state`` switched off on the instance, so
+    AutoReset builds both observations and selects (its generic path)."""
+    clone = copy.copy(env)
+    clone.observation_from_state = False
+    return clone
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("Maze-v0", {}),
+        ("MazePartial-v0", {}),
+        ("MazeEmbodied-v0", {}),
+        ("Corridor-v0", {"length": 3}),
+        ("CartPole-v1", {}),
+    ],
+)
+def test_auto_reset_observation_from_state_equals_the_select_path(name: str, kwargs: dict) -> None:
+    """AutoReset over an env with ``get_obs`` (one observation, from the kept state) gives
+    exactly the outputs of the select-between-two-observations path, final observations
+    included, across many auto-resets."""
+    from envs.registry import make
+
+    env, params = make(name, **kwargs)
+    assert env.observation_from_state
+    assert not AutoReset(env).observation_from_state  # a wrapper does not inherit it
+    fast = scan_rollout(AutoReset(env), params, jax.random.key(3), num_steps=300)
+    slow = scan_rollout(AutoReset(_select_path(env)), params, jax.random.key(3), num_steps=300)
+    done = fast[2][4] | fast[2][5]
+    assert done.sum() >= 5  # auto-resets happened
+    for x, y in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_maze_auto_reset_never_generates_levels(monkeypatch) -> None:
     """The real maze env with a level bank in params: auto-resetting steps generate nothing."""
     navigation = pytest.importorskip("envs.navigation", reason="envs/navigation.py is not written yet")
