@@ -4,8 +4,9 @@
   has channels [wall, target one-hot].
 - ``"partially-observable"``: the same moves; the map has channels [seen wall, seen free,
   target if seen], where "seen" accumulates (logical or) the cells visible from every pose
-  so far within a (2R+1)^2 window (R = 2) with line-of-sight occlusion
-  (``envs.visibility``). The target bit stays on once the target cell was seen.
+  so far within a (2R+1)^2 window (R = 2) with occlusion (``envs.visibility``; rule
+  ``visibility``: "ray", line of sight between cell centres, by default, or "shadow", the
+  CALVIN reference code's angular shadow casting). The target bit stays on once the target cell was seen.
 - ``"embodied"``: pose (o, r, c), 5 actions (forward, backward, turn right, turn left,
   done; ``envs.grid.EMBODIED_*``), the partially observable map.
 
@@ -57,7 +58,7 @@ from flax import struct
 from envs import grid, render as render_lib
 from envs.core import EnvParams, Environment
 from envs.spaces import Box, Dict, Discrete
-from envs.visibility import DEFAULT_RADIUS, ROW_BITS, pack_rows, window_visibility_rows
+from envs.visibility import DEFAULT_RADIUS, DEFAULT_RULE, ROW_BITS, checked_rule, pack_rows, window_visibility_rows
 from jaxplan.errors import ConfigError
 
 FULLY_OBSERVABLE = "fully-observable"
@@ -140,7 +141,8 @@ class NavigationParams(EnvParams):
     wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these, so
     change levels through ``make_params``, not ``replace(walls=...)``). Static: ``max_steps``
     (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``,
-    ``loop_rule`` (``LOOP_RULES``, module docstring).
+    ``loop_rule`` (``LOOP_RULES``, module docstring), ``visibility`` (``envs.visibility``
+    ``VISIBILITY_RULES``).
     """
 
     walls: jax.Array
@@ -151,6 +153,7 @@ class NavigationParams(EnvParams):
     backward_enabled: bool = struct.field(pytree_node=False, default=False)
     loop_detection: bool = struct.field(pytree_node=False, default=True)
     loop_rule: str = struct.field(pytree_node=False, default="repeat")
+    visibility: str = struct.field(pytree_node=False, default=DEFAULT_RULE)
 
     @property
     def num_levels(self) -> int:
@@ -214,6 +217,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         loop_detection: bool = True,
         view_radius: int = DEFAULT_RADIUS,
         loop_rule: str = "repeat",
+        visibility: str = DEFAULT_RULE,
     ) -> NavigationParams:
         """Params from any struct with fields walls (N,H,W), start (N,2|3), target (N,2)
         (e.g. ``envs.datasets.sample_tasks``); one level (H,W), (2|3,), (2,) is also taken."""
@@ -232,6 +236,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
         self._checked_loop_rule(loop_rule)
+        checked_rule(visibility)
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
         if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:
@@ -246,6 +251,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             backward_enabled=bool(backward_enabled),
             loop_detection=bool(loop_detection),
             loop_rule=loop_rule,
+            visibility=visibility,
         )
 
     @property
@@ -315,7 +321,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         window_mask = jnp.uint32((1 << size) - 1)
         col = pos[1].astype(jnp.uint32)
         walls = jnp.stack([(params.wall_rows[level, pos[0] + i] >> col) & window_mask for i in range(size)])
-        visible = window_visibility_rows(walls, R) << col  # (S,) in padded columns
+        # the rule is checked where it is used: ``replace(visibility=...)`` skips make_params
+        visible = window_visibility_rows(walls, R, checked_rule(params.visibility)) << col  # (S,), padded columns
         # Scatter the S visible rows into the (H + 2R) seen rows elementwise (no scatter op).
         offset = jnp.arange(seen.shape[0]) - pos[0]
         add = jnp.zeros_like(seen)

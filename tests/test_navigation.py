@@ -357,6 +357,32 @@ def test_unknown_loop_rule_is_a_config_error() -> None:
         env.reset(KEY, params)
 
 
+def test_unknown_visibility_rule_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="visibility rule 'cone'; allowed: ray, shadow"):
+        one_level(ENVS[PARTIALLY_OBSERVABLE], corridor(), (1, 1), (1, 7), visibility="cone")
+    from envs.registry import make
+
+    env, params = make("MazePartial-v0", visibility="cone")
+    with pytest.raises(ConfigError, match="visibility"):
+        env.reset(KEY, params)
+
+
+@pytest.mark.parametrize("rule", ["shadow", "ray"])
+def test_seen_map_follows_the_visibility_rule(rule: str) -> None:
+    """The first observation of a partially observable episode is the start's visible window
+    under the chosen rule (and the two rules differ on this level)."""
+    rng = np.random.default_rng(3)
+    walls = rng.random((9, 9)) < 0.45
+    walls[4, 4] = False
+    env = ENVS[PARTIALLY_OBSERVABLE]
+    params = one_level(env, walls, (4, 4), (0, 0) if not walls[0, 0] else (4, 4), visibility=rule)
+    obs, _ = env.reset(KEY, params)
+    seen = np.asarray(obs["map"][..., 0] + obs["map"][..., 1] > 0) | (np.asarray(obs["map"][..., 2]) > 0)
+    expected = {r: np.asarray(visible_window(jnp.asarray(walls), jnp.asarray((4, 4)), rule=r)) for r in ("shadow", "ray")}
+    np.testing.assert_array_equal(seen, expected[rule])
+    assert not np.array_equal(expected["shadow"], expected["ray"])
+
+
 def test_repeat_rule_ends_an_oscillation_after_two_cycles_of_six() -> None:
     """Right/left from (1, 1): the path alternates A, B, ...; the nearest earlier A at
     distance >= 5 is 6 back, so the loop is declared once 12 poses repeat: at step 11."""

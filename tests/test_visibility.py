@@ -1,16 +1,21 @@
-"""Line-of-sight visibility (envs.visibility) against an independent sampled-segment check."""
+"""Visibility (envs.visibility): the ray rule against an independent sampled-segment check;
+the shadow rule (the CALVIN reference's angular shadow casting) against its exact definition
+(``shadow_window``), hand-checked cases, symmetry and monotonicity."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from envs.visibility import (
     blocker_table,
+    hiding_sets,
     pack_rows,
+    shadow_window,
     visible_window,
     window_visibility,
     window_visibility_rows,
@@ -47,7 +52,7 @@ def reference_visible(walls: np.ndarray, pos: tuple[int, int], radius: int = RAD
     return out
 
 
-visible_jit = jax.jit(visible_window)
+visible_jit = jax.jit(lambda walls, pos: visible_window(walls, pos, rule="ray"))
 
 
 @settings(deadline=None, max_examples=40)
@@ -76,7 +81,7 @@ def test_open_field_sees_the_whole_window_clipped_to_the_map() -> None:
 def test_walls_are_seen_and_hide_what_is_behind() -> None:
     walls = np.zeros((5, 5), bool)
     walls[2, 3] = True  # right of the centre
-    got = np.asarray(visible_window(walls, jnp.asarray((2, 2))))
+    got = np.asarray(visible_window(walls, jnp.asarray((2, 2)), rule="ray"))
     assert got[2, 3]  # the wall itself
     # (2,2)->(2,4) crosses (2,3); (2,2)->(1,4) crosses (1,3) and (2,3); (2,2)->(0,4) only (1,3).
     assert not got[2, 4] and not got[1, 4] and not got[3, 4]
@@ -88,21 +93,99 @@ def test_diagonal_neighbour_seen_past_two_walls() -> None:
     """A segment through a grid corner touches no open square: the corner cells don't block."""
     walls = np.zeros((5, 5), bool)
     walls[1, 2] = walls[2, 1] = True
-    got = np.asarray(visible_window(walls, jnp.asarray((2, 2))))
+    got = np.asarray(visible_window(walls, jnp.asarray((2, 2)), rule="ray"))
     assert got[1, 1] and got[0, 0]  # (0, 0) is blocked only by (1, 1), which is free
     assert not got[0, 2] and not got[2, 0]
 
 
-def test_bit_rows_match_the_table() -> None:
-    """The packed form used by the environments equals the matrix-product form."""
+@pytest.mark.parametrize("rule", ["ray", "shadow"])
+def test_bit_rows_match_the_table(rule: str) -> None:
+    """The packed form used by the environments equals the dense form."""
     rng = np.random.default_rng(0)
     size = 2 * RADIUS + 1
     windows = rng.random((3000, size, size)) < 0.4
-    expected = np.asarray(window_visibility(jnp.asarray(windows), RADIUS))
+    expected = np.asarray(window_visibility(jnp.asarray(windows), RADIUS, rule))
     rows = (windows * (1 << np.arange(size))).sum(-1).astype(np.uint32)
-    bits = np.asarray(window_visibility_rows(jnp.asarray(rows), RADIUS))
+    bits = np.asarray(window_visibility_rows(jnp.asarray(rows), RADIUS, rule))
     got = (bits[..., None] >> np.arange(size, dtype=np.uint32)) & 1
     np.testing.assert_array_equal(got.astype(bool), expected)
+
+
+def test_ray_hiding_sets_are_the_blocker_table() -> None:
+    table = blocker_table(RADIUS)
+    for t, sets in enumerate(hiding_sets("ray", RADIUS)):
+        assert sorted(b for (b,) in sets) == list(np.flatnonzero(table[t]))
+
+
+# ----------------------------------------------------------------------------- shadow rule
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_shadow_hiding_sets_reproduce_the_definition(radius: int) -> None:
+    """The static hiding sets (what the environments evaluate) give exactly
+    ``shadow_window`` on random windows of every wall density, the centre kept free."""
+    rng = np.random.default_rng(radius)
+    size = 2 * radius + 1
+    windows = rng.random((1500, size, size)) < rng.uniform(0.05, 0.9, (1500, 1, 1))
+    windows[:, radius, radius] = False
+    got = np.asarray(jax.jit(lambda w: window_visibility(w, radius, "shadow"))(jnp.asarray(windows)))
+    for w, g in zip(windows, got):
+        np.testing.assert_array_equal(g, shadow_window(w, radius), err_msg=f"\n{w.astype(int)}")
+
+
+def _window(*walls: tuple[int, int]) -> np.ndarray:
+    """A 5x5 window with walls at the given offsets from the centre."""
+    w = np.zeros((5, 5), bool)
+    for dr, dc in walls:
+        w[2 + dr, 2 + dc] = True
+    return w
+
+
+def _seen(*walls: tuple[int, int]) -> callable:
+    vis = shadow_window(_window(*walls))
+    return lambda dr, dc: bool(vis[2 + dr, 2 + dc])
+
+
+def test_shadow_hand_cases() -> None:
+    """Cases read off the reference's angular shadow casting (radius 2)."""
+    assert shadow_window(_window()).all()  # open field: the whole window
+    # a diagonal neighbour is hidden only behind both orthogonal neighbours
+    assert _seen((-1, 0))(-1, -1) and _seen((0, -1))(-1, -1)
+    assert not _seen((-1, 0), (0, -1))(-1, -1)
+    # the wall straight ahead is seen and hides the cell behind it and the two beside that
+    seen = _seen((-1, 0))
+    assert seen(-1, 0) and not seen(-2, 0) and not seen(-2, -1) and not seen(-2, 1)
+    assert seen(-2, -2) and seen(-2, 2)
+    # a diagonal wall alone hides the corner behind it but not the cells beside the corner
+    seen = _seen((-1, -1))
+    assert not seen(-2, -2) and seen(-2, -1) and seen(-1, -2)
+    # ... together with the cell next to the target it does (the ray rule needs neither)
+    assert not _seen((-1, -1), (-2, 0))(-2, -1)
+    assert _seen((-1, -1), (-2, 0))(-1, -2)
+    assert not _seen((-1, -2), (-1, 0))(-2, -2)
+    # a cell at radius 2 never hides another
+    assert _seen((-2, -1))(-2, -2) and _seen((-2, 0))(-2, -1)
+
+
+@settings(deadline=None, max_examples=60)
+@given(seed=st.integers(0, 2**31 - 1), density=st.floats(0.05, 0.8))
+def test_shadow_is_symmetric_and_monotone(seed: int, density: float) -> None:
+    """Rotating or mirroring the window rotates or mirrors what is seen, and one more wall
+    never reveals a cell (walls are seen: only the cells they hide go)."""
+    rng = np.random.default_rng(seed)
+    w = rng.random((5, 5)) < density
+    w[2, 2] = False
+    vis = shadow_window(w)
+    for k in range(4):
+        for flip in (False, True):
+            t = (lambda x: np.rot90(np.fliplr(x) if flip else x, k))
+            np.testing.assert_array_equal(shadow_window(t(w)), t(vis))
+    free = np.argwhere(~w)
+    r, c = free[rng.integers(len(free))]
+    if (r, c) != (2, 2):
+        more = w.copy()
+        more[r, c] = True
+        assert not (shadow_window(more) & ~vis).any()
 
 
 def test_pack_rows_pads_with_walls() -> None:

@@ -5,7 +5,7 @@ expert: the observation ``envs.navigation.NavigationEnv`` returns after replayin
 expert's actions from the episode's start (the expert itself planned on the full map). The
 environment is the one the rollouts use, so training and test observations are built by the
 same code (fully observable maps are constant along an episode; partially observable ones
-accumulate the line-of-sight windows of ``envs.visibility`` along the expert poses).
+accumulate the visible windows of ``envs.visibility`` along the expert poses).
 """
 
 from __future__ import annotations
