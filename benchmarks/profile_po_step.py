@@ -33,15 +33,16 @@ environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.v
 - ``visibility``: the wall-window gather and ``envs.visibility.window_visibility_rows``
   only (the first half of ``_look``; ``look - visibility`` is the seen-map update);
 - ``move``: ``NavigationEnv._is_legal`` for the drawn action's move;
-- ``loop_check``: the loop-detection bookkeeping of ``step`` (``_pose_index``,
-  ``_pose_bits``, the revisit bit test, the or into the visited words);
+- ``loop_check``: the loop-detection bookkeeping of ``step`` for the profiled loop rule:
+  "repeat", the path write and ``envs.navigation.repeats_cycle`` at a random path length;
+  "revisit", ``_pose_index``, ``_pose_bits``, the revisit bit test and the or into the
+  visited words;
 - ``observation_po``: ``NavigationEnv.get_obs`` (unpacking the seen rows into the
   (H, W, 3) float map), consumed.
 
-Loop rule: every piece runs the environments with ``loop_rule="revisit"`` (the bit-set
-rule that was the default when this profile was written; ``loop_check`` is its
-bookkeeping). The default rule is now "repeat" (a pose path per env and a pass over it per
-step), so ``full_po`` here is not env-speed's current program.
+Loop rule: every piece runs the environments with ``--loop-rule`` (default "repeat", the
+environments' default; "revisit" is the bit-set rule that was the default when this profile
+was first written).
 
 Inputs that the pieces need besides the action (a position, a level) are drawn at random
 per step, never carried unchanged, so XLA cannot hoist a piece out of the loop.
@@ -79,7 +80,7 @@ import jax.numpy as jnp
 
 from benchmarks.env_speed import make_rollout
 from envs import grid
-from envs.navigation import draw_index
+from envs.navigation import draw_index, repeats_cycle
 from envs.registry import make
 from envs.visibility import window_visibility_rows
 from envs.wrappers import wrap
@@ -87,7 +88,7 @@ from jaxplan.runner.provenance import provenance
 from jaxplan.runner.results import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
-LOOP_RULE = "revisit"  # the rule every piece runs with (module docstring)
+LOOP_RULES = ("repeat", "revisit")  # --loop-rule choices (module docstring)
 
 # piece -> description (table order)
 PIECES: dict[str, str] = {
@@ -102,8 +103,8 @@ PIECES: dict[str, str] = {
     "look": "_look: window gather + visibility + seen-map update",
     "visibility": "window gather + window_visibility_rows only",
     "move": "_is_legal (the move's legality)",
-    "loop_check": "loop detection bookkeeping (_pose_index, _pose_bits, revisit)",
-    "observation_po": "_observation (unpack seen rows to (H,W,3) float map), consumed",
+    "loop_check": "loop detection bookkeeping of the profiled loop rule (alone)",
+    "observation_po": "get_obs (unpack seen rows to (H,W,3) float map), consumed",
     "key_split": "per-env jax.random.split(key) as AutoReset does it, consumed",
     "harness": "scan + key splits + action draw only",
     "full_fo": "FO step + AutoReset + EpisodeStatistics (env-speed harness, obs dropped)",
@@ -155,11 +156,11 @@ def _rand_pos(key: jax.Array, H: int, W: int, num_levels: int = 1) -> tuple[jax.
     return jnp.stack([cell // W, cell % W]).astype(jnp.int32), (i // (H * W)).astype(jnp.int32)
 
 
-def build_pieces(batch: int, steps: int) -> dict[str, tuple[Callable, Callable, Callable]]:
+def build_pieces(batch: int, steps: int, loop_rule: str = "repeat") -> dict[str, tuple[Callable, Callable, Callable]]:
     """piece -> (rollout(key) for timing, init(keys) -> batched carry, per-env piece(carry, key, action))."""
-    env_po, params_po = make("MazePartial-v0", loop_rule=LOOP_RULE)
-    _, params_po_noloop = make("MazePartial-v0", loop_detection=False, loop_rule=LOOP_RULE)
-    env_fo, params_fo = make("Maze-v0", loop_rule=LOOP_RULE)
+    env_po, params_po = make("MazePartial-v0", loop_rule=loop_rule)
+    _, params_po_noloop = make("MazePartial-v0", loop_detection=False, loop_rule=loop_rule)
+    env_fo, params_fo = make("Maze-v0", loop_rule=loop_rule)
     _, H, W = params_po.walls.shape
     R = params_po.view_radius
     n = env_po.num_actions
@@ -172,7 +173,8 @@ def build_pieces(batch: int, steps: int) -> dict[str, tuple[Callable, Callable, 
     # --- isolated pieces: (init, per-env piece) -----------------------------------------
     def digest(state):
         # Depends on every state field: XLA drops loop-carried values no output needs.
-        words = (state.seen.sum() ^ state.visited.sum()).astype(jnp.int32)
+        loop_state = state.visited.sum() if state.visited is not None else state.path.sum().astype(jnp.uint32)
+        words = (state.seen.sum() ^ loop_state).astype(jnp.int32)
         return words + state.pose.sum() + state.time + state.level
 
     def state_piece(state, key, action):
@@ -207,7 +209,16 @@ def build_pieces(batch: int, steps: int) -> dict[str, tuple[Callable, Callable, 
         legal = env_po._is_legal(params_po, state.level, pos, delta)
         return state, legal.astype(jnp.int32)
 
+    def repeat_loop_piece(state, key, action):
+        pose, _ = _rand_pos(key, H, W)
+        index = env_po._pose_index(pose, H, W)
+        n = 1 + (index + action) % params_po.max_steps  # a path length that varies per step
+        path = state.path.at[n].set(index.astype(jnp.int16))
+        return state.replace(path=path), repeats_cycle(path, n).astype(jnp.int32)
+
     def loop_piece(state, key, action):
+        if loop_rule == "repeat":
+            return repeat_loop_piece(state, key, action)
         pose, _ = _rand_pos(key, H, W)
         pose_bits = env_po._pose_bits(pose, H, W)
         index = env_po._pose_index(pose, H, W)
@@ -397,7 +408,7 @@ def to_markdown(data: dict[str, Any]) -> str:
         f"{data['provenance']['device']['cpu_count']} cores, load average at start "
         f"{data['provenance']['device']['load_average_at_start']}); commit "
         f"{data['provenance']['git_commit'][:12]} (dirty: {data['provenance']['git_dirty']}).",
-        f"Steps {data['steps']}, median of {data['repeats']} repeats, compile time apart. "
+        f"Loop rule {data.get('loop_rule', 'revisit')!r}. Steps {data['steps']}, median of {data['repeats']} repeats, compile time apart. "
         "Share = seconds per batch-step / those of full_po at the same batch; spread = (max - min) / "
         "median of the repeats (repeats run round-robin over the pieces). Every piece "
         "includes the harness (see the harness row). flops / bytes: XLA cost analysis of one "
@@ -434,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "results" / "env-speed")
     parser.add_argument("--pieces", nargs="+", default=None, choices=list(PIECES), help="subset (default: all)")
     parser.add_argument("--no-cost", action="store_true", help="skip XLA cost analysis")
+    parser.add_argument("--loop-rule", choices=LOOP_RULES, default="repeat", help="the environments' loop rule")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or min(args.batches) < 1:
         parser.error("steps, repeats and batches must be >= 1")
@@ -445,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     prov = provenance(sys.argv if argv is None else ["profile_po_step", *argv])
     results: dict[str, dict[str, dict[str, Any]]] = {}
     for batch in args.batches:
-        built = build_pieces(batch, args.steps)
+        built = build_pieces(batch, args.steps, args.loop_rule)
         rows = time_pieces(built, pieces, batch, args.steps, args.repeats, not args.no_cost)
         for name, rec in rows.items():
             print(f"batch {batch:6d} {name:15s} {rec['seconds_per_batch_step']:.3e} s/batch-step "
@@ -458,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
         "env": "MazePartial-v0 (contrast: Maze-v0)",
         "steps": args.steps,
         "repeats": args.repeats,
+        "loop_rule": args.loop_rule,
         "batches": args.batches,
         "pieces": {k: PIECES[k] for k in pieces},
         "provenance": prov,
