@@ -181,10 +181,12 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
 
     observation_from_state = True
 
-    def __init__(self, mode: str, render_scale: int = 16, default_num_levels: int = 1024):
+    def __init__(self, mode: str, render_scale: int = 16, default_num_levels: int = 1024, visibility: str = DEFAULT_RULE):
+        """``visibility``: the rule ``make_params`` uses unless told otherwise (``envs.visibility``)."""
         if mode not in MODES:
             raise ConfigError(f"unknown navigation mode {mode!r}; allowed: {', '.join(MODES)}")
         self.mode = mode
+        self.visibility = checked_rule(visibility)
         self.render_scale = int(render_scale)
         self.default_num_levels = int(default_num_levels)
         self.name = f"Navigation-{mode}"
@@ -217,7 +219,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         loop_detection: bool = True,
         view_radius: int = DEFAULT_RADIUS,
         loop_rule: str = "repeat",
-        visibility: str = DEFAULT_RULE,
+        visibility: Optional[str] = None,
     ) -> NavigationParams:
         """Params from any struct with fields walls (N,H,W), start (N,2|3), target (N,2)
         (e.g. ``envs.datasets.sample_tasks``); one level (H,W), (2|3,), (2,) is also taken."""
@@ -236,7 +238,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
         self._checked_loop_rule(loop_rule)
-        checked_rule(visibility)
+        visibility = checked_rule(self.visibility if visibility is None else visibility)
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
         if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:
@@ -257,8 +259,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
     @property
     def default_params(self) -> NavigationParams:
         """A bank of ``default_num_levels`` 15x15 perfect mazes (7x7 cells), expert paths of
-        at least 15 moves (``envs.datasets.sample_tasks``, key 0), built once per process."""
-        return _default_params(self.mode, self.default_num_levels)
+        at least 15 moves (``envs.datasets.sample_tasks``, key 0), built once per process, with this env's ``visibility`` rule."""
+        return _default_params(self.mode, self.default_num_levels, self.visibility)
 
     def observation_space(self, params: NavigationParams) -> Dict:
         _, H, W = params.walls.shape
@@ -460,10 +462,10 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
 
 
 @functools.lru_cache(maxsize=8)
-def _default_params(mode: str, num_levels: int) -> NavigationParams:
+def _default_params(mode: str, num_levels: int, visibility: str = DEFAULT_RULE) -> NavigationParams:
     from envs import datasets  # written separately; imported lazily so this module stands alone
 
     tasks = datasets.sample_tasks(
         jax.random.key(0), num_levels, height_cells=7, width_cells=7, min_moves=15, embodied=(mode == EMBODIED)
     )
-    return NavigationEnv(mode).make_params(tasks)
+    return NavigationEnv(mode, visibility=visibility).make_params(tasks)

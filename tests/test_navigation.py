@@ -362,9 +362,15 @@ def test_unknown_visibility_rule_is_a_config_error() -> None:
         one_level(ENVS[PARTIALLY_OBSERVABLE], corridor(), (1, 1), (1, 7), visibility="cone")
     from envs.registry import make
 
-    env, params = make("MazePartial-v0", visibility="cone")
     with pytest.raises(ConfigError, match="visibility"):
-        env.reset(KEY, params)
+        make("MazePartial-v0", visibility="cone")
+    # params changed after make_params skip its check: the step checks on use
+    env, params = make("MazePartial-v0")
+    with pytest.raises(ConfigError, match="visibility"):
+        env.reset(KEY, params.replace(visibility="cone"))
+    # the registry's keyword sets the env's rule, which make_params follows
+    env, params = make("MazePartial-v0", visibility="shadow")
+    assert env.visibility == "shadow" and params.visibility == "shadow"
 
 
 @pytest.mark.parametrize("rule", ["shadow", "ray"])

@@ -172,3 +172,23 @@ def test_options_are_checked():
     assert (config.hidden, config.epochs, config.loss, config.beta, config.gppn_kernel, config.learning_rate) == (16, 3, "reweighted", 0.1, 5, 1e-3)
     config, _ = suite.planner_config(Configuration("calvin-ablation", "x", "calvin", "partially-observable", "lq+la", (0,), {}))
     assert config.loss_terms == ("lq", "la") and config.loss == "reweighted" and config.iterations == 60
+
+
+def test_visibility_option_reaches_the_training_maps():
+    """``visibility`` (a suite option) selects the view rule of the partially observable
+    maps the planners train on; a bad value is a one-line ConfigError."""
+    from jaxplan.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="visibility must be one of ray, shadow"):
+        suite.planner_config(Configuration("calvin-2d", "x", "calvin", "partially-observable", "standard", (0,),
+                                           {"visibility": "cone"}))
+    configs = {}
+    for rule in ("ray", "shadow"):
+        opts = {"partially-observable": {"visibility": rule}} if rule == "shadow" else {}
+        configs[rule], _ = suite.planner_config(
+            Configuration("calvin-2d", "x", "calvin", "partially-observable", "standard", (0,), opts))
+    assert configs["ray"].visibility == "ray" and configs["shadow"].visibility == "shadow"
+    data = datasets.make_dataset(4, 6, height_cells=4, width_cells=4, min_moves=4)
+    maps = {rule: np.asarray(make_samples(c.env(), data).maps) for rule, c in configs.items()}
+    assert maps["ray"].shape == maps["shadow"].shape
+    assert not np.array_equal(maps["ray"], maps["shadow"])

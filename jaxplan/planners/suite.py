@@ -30,7 +30,8 @@ Options (``[presets.NAME.options]``; sub-tables named after a setting, then a pl
 ``[PLANNER.SETTING]``, override them in that order):
 train_mazes, val_mazes, test_mazes, curve_mazes (rollouts after every epoch for the training
 curve, 0 for none), epochs, batch_size, hidden, iterations, learning_rate, rollout_batch,
-max_steps, data_seed, gppn_kernel, vin_q_channels, maze_cells (7: 15x15 grids), min_moves (15).
+max_steps, data_seed, gppn_kernel, vin_q_channels, maze_cells (7: 15x15 grids), min_moves (15),
+visibility ("ray", the default, or "shadow", the reference code's view rule: ``envs.visibility``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ import numpy as np
 from envs import datasets
 from envs.maze import embodied_expert_trajectory, expert_trajectory
 from envs.navigation import FULLY_OBSERVABLE, MODES
+from envs.visibility import VISIBILITY_RULES
 from jaxplan.errors import ConfigError
 from jaxplan.planners import training as tr
 from jaxplan.planners.data import Samples, make_samples
@@ -68,7 +70,7 @@ CHECKPOINT_VERSION = 1
 DATA_OPTIONS = {"train_mazes": 4000, "val_mazes": 1000, "test_mazes": 1000, "curve_mazes": 0, "data_seed": 0,
                 "maze_cells": 7, "min_moves": 15}
 CONFIG_OPTIONS = ("epochs", "batch_size", "hidden", "iterations", "learning_rate", "rollout_batch", "max_steps",
-                  "gppn_kernel", "vin_q_channels")
+                  "gppn_kernel", "vin_q_channels", "visibility")
 _INT_OPTIONS = {"epochs", "batch_size", "hidden", "iterations", "rollout_batch", "max_steps", "gppn_kernel",
                 "vin_q_channels", *DATA_OPTIONS}
 
@@ -100,6 +102,8 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
             raise ConfigError(f"{cfg.suite}: unknown option {k!r}; allowed: {', '.join(sorted(allowed))}")
         if k in _INT_OPTIONS and (isinstance(v, bool) or not isinstance(v, int) or v < (0 if k in ("curve_mazes", "data_seed") else 1)):
             raise ConfigError(f"{cfg.suite}: option {k} must be a {'non-negative' if k in ('curve_mazes', 'data_seed') else 'positive'} integer, got {v!r}")
+        if k == "visibility" and v not in VISIBILITY_RULES:
+            raise ConfigError(f"{cfg.suite}: option visibility must be one of {', '.join(VISIBILITY_RULES)}, got {v!r}")
         if k == "learning_rate" and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
             raise ConfigError(f"{cfg.suite}: option learning_rate must be a positive number, got {v!r}")
     return merged

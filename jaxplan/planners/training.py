@@ -23,6 +23,7 @@ from flax import struct
 
 from envs import grid
 from envs.navigation import EMBODIED, FULLY_OBSERVABLE, MODES, NavigationEnv
+from envs.visibility import DEFAULT_RULE, checked_rule
 from jaxplan.errors import ConfigError
 from jaxplan.planners.data import Samples, single_level_params
 from jaxplan.planners.losses import LOSS_TERMS, planner_loss
@@ -65,6 +66,7 @@ class PlannerConfig:
     warm_start: bool = True  # V of the previous rollout step starts the next plan
     max_steps: Optional[int] = None  # rollout step limit (None: the environment's)
     rollout_batch: int = 100  # episodes run at a time (rollout.rollout_pool)
+    visibility: str = DEFAULT_RULE  # partially observable view rule (envs.visibility: "ray" | "shadow")
 
     def resolved(self) -> "PlannerConfig":
         if self.algorithm not in ALGORITHMS:
@@ -73,6 +75,7 @@ class PlannerConfig:
             raise ConfigError(f"unknown setting {self.setting!r}; allowed: {', '.join(MODES)}")
         if self.loss not in LOSSES:
             raise ConfigError(f"unknown loss {self.loss!r}; allowed: {', '.join(LOSSES)}")
+        checked_rule(self.visibility)
         if "lq" not in self.loss_terms or any(t not in LOSS_TERMS for t in self.loss_terms):
             raise ConfigError(f"loss_terms must include 'lq' and be among {LOSS_TERMS}, got {self.loss_terms}")
         embodied = self.setting == EMBODIED
@@ -99,7 +102,7 @@ class PlannerConfig:
                           vin_q_channels=c.vin_q_channels, gppn_kernel=c.gppn_kernel, gamma=c.gamma)
 
     def env(self) -> NavigationEnv:
-        return NavigationEnv(self.setting)
+        return NavigationEnv(self.setting, visibility=self.visibility)
 
     def optimizer(self) -> optax.GradientTransformation:
         c = self.resolved()
