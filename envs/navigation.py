@@ -259,7 +259,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
     @property
     def default_params(self) -> NavigationParams:
         """A bank of ``default_num_levels`` 15x15 perfect mazes (7x7 cells), expert paths of
-        at least 15 moves (``envs.datasets.sample_tasks``, key 0), built once per process, with this env's ``visibility`` rule."""
+        at least 15 moves (``envs.datasets.sample_tasks``, key 0), built once per process;
+        with this env's ``visibility`` rule."""
         return _default_params(self.mode, self.default_num_levels, self.visibility)
 
     def observation_space(self, params: NavigationParams) -> Dict:
