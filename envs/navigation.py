@@ -6,7 +6,8 @@
   target if seen], where "seen" accumulates (logical or) the cells visible from every pose
   so far within a (2R+1)^2 window (R = 2) with occlusion (``envs.visibility``; rule
   ``visibility``: "ray", line of sight between cell centres, by default, or "shadow", the
-  CALVIN reference code's angular shadow casting). The target bit stays on once the target cell was seen.
+  CALVIN reference code's angular shadow casting). The target bit stays on once the target
+  cell was seen.
 - ``"embodied"``: pose (o, r, c), 5 actions (forward, backward, turn right, turn left,
   done; ``envs.grid.EMBODIED_*``), the partially observable map.
 
@@ -181,7 +182,9 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
 
     observation_from_state = True
 
-    def __init__(self, mode: str, render_scale: int = 16, default_num_levels: int = 1024, visibility: str = DEFAULT_RULE):
+    def __init__(
+        self, mode: str, render_scale: int = 16, default_num_levels: int = 1024, visibility: str = DEFAULT_RULE
+    ):
         """``visibility``: the rule ``make_params`` uses unless told otherwise (``envs.visibility``)."""
         if mode not in MODES:
             raise ConfigError(f"unknown navigation mode {mode!r}; allowed: {', '.join(MODES)}")
