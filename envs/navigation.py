@@ -59,7 +59,15 @@ from flax import struct
 from envs import grid, render as render_lib
 from envs.core import EnvParams, Environment
 from envs.spaces import Box, Dict, Discrete
-from envs.visibility import DEFAULT_RADIUS, DEFAULT_RULE, ROW_BITS, checked_rule, pack_rows, window_visibility_rows
+from envs.visibility import (
+    DEFAULT_RADIUS,
+    DEFAULT_RULE,
+    MAX_SHADOW_RADIUS,
+    ROW_BITS,
+    checked_rule,
+    pack_rows,
+    window_visibility_rows,
+)
 from jaxplan.errors import ConfigError
 
 FULLY_OBSERVABLE = "fully-observable"
@@ -242,6 +250,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
         self._checked_loop_rule(loop_rule)
         visibility = checked_rule(self.visibility if visibility is None else visibility)
+        if visibility == "shadow" and view_radius > MAX_SHADOW_RADIUS:
+            raise ValueError(f"the shadow visibility rule supports view_radius <= {MAX_SHADOW_RADIUS}, got {view_radius}")
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
         if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:

@@ -47,7 +47,8 @@ from jaxplan.errors import ConfigError
 DEFAULT_RADIUS = 2
 VISIBILITY_RULES = ("ray", "shadow")
 DEFAULT_RULE = "ray"
-MAX_HIDING_SET = 3  # the shadow rule's hiding sets are enumerated up to this size
+MAX_HIDING_SET = 3  # the shadow rule's hiding sets are enumerated up to this size ...
+MAX_SHADOW_RADIUS = 2  # ... which is checked to be complete (tests) up to this radius
 
 
 def _crossings(delta: int) -> list[Fraction]:
@@ -151,6 +152,8 @@ def hiding_sets(rule: str = DEFAULT_RULE, radius: int = DEFAULT_RADIUS) -> tuple
     if rule == "ray":
         table = blocker_table(radius)
         return tuple(tuple((int(b),) for b in np.flatnonzero(table[t])) for t in range(size * size))
+    if radius > MAX_SHADOW_RADIUS:
+        raise ValueError(f"the shadow visibility rule supports view radius <= {MAX_SHADOW_RADIUS}, got {radius}")
     centre = radius * size + radius
     others = [c for c in range(size * size) if c != centre]
     found: list[list[tuple[int, ...]]] = [[] for _ in range(size * size)]

@@ -133,6 +133,11 @@ def test_shadow_hiding_sets_reproduce_the_definition(radius: int) -> None:
         np.testing.assert_array_equal(g, shadow_window(w, radius), err_msg=f"\n{w.astype(int)}")
 
 
+def test_shadow_rule_is_limited_to_the_checked_radius() -> None:
+    with pytest.raises(ValueError, match="radius <= 2"):
+        hiding_sets("shadow", 3)
+
+
 def _window(*walls: tuple[int, int]) -> np.ndarray:
     """A 5x5 window with walls at the given offsets from the centre."""
     w = np.zeros((5, 5), bool)
