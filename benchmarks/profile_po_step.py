@@ -408,7 +408,8 @@ def to_markdown(data: dict[str, Any]) -> str:
         f"{data['provenance']['device']['cpu_count']} cores, load average at start "
         f"{data['provenance']['device']['load_average_at_start']}); commit "
         f"{data['provenance']['git_commit'][:12]} (dirty: {data['provenance']['git_dirty']}).",
-        f"Loop rule {data.get('loop_rule', 'revisit')!r}. Steps {data['steps']}, median of {data['repeats']} repeats, compile time apart. "
+        f"Loop rule {data.get('loop_rule', 'revisit')!r}. Steps {data['steps']}, median of "
+        f"{data['repeats']} repeats, compile time apart. "
         "Share = seconds per batch-step / those of full_po at the same batch; spread = (max - min) / "
         "median of the repeats (repeats run round-robin over the pieces). Every piece "
         "includes the harness (see the harness row). flops / bytes: XLA cost analysis of one "

@@ -62,7 +62,6 @@ from envs.spaces import Box, Dict, Discrete
 from envs.visibility import (
     DEFAULT_RADIUS,
     DEFAULT_RULE,
-    MAX_SHADOW_RADIUS,
     ROW_BITS,
     checked_rule,
     pack_rows,
@@ -249,9 +248,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
         self._checked_loop_rule(loop_rule)
-        visibility = checked_rule(self.visibility if visibility is None else visibility)
-        if visibility == "shadow" and view_radius > MAX_SHADOW_RADIUS:
-            raise ValueError(f"the shadow visibility rule supports view_radius <= {MAX_SHADOW_RADIUS}, got {view_radius}")
+        visibility = checked_rule(self.visibility if visibility is None else visibility, view_radius)
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
         if loop_rule == "repeat" and poses > np.iinfo(np.int16).max:

@@ -93,10 +93,14 @@ def blocker_table(radius: int = DEFAULT_RADIUS) -> np.ndarray:
     return table
 
 
-def checked_rule(rule: str) -> str:
-    """``rule`` if it is one of ``VISIBILITY_RULES``, else a one-line ``ConfigError``."""
+def checked_rule(rule: str, radius: int | None = None) -> str:
+    """``rule`` if it is one of ``VISIBILITY_RULES``, else a one-line ``ConfigError``; with a
+    ``radius``, also a ValueError where the rule does not support it (shadow: radius <=
+    ``MAX_SHADOW_RADIUS``)."""
     if rule not in VISIBILITY_RULES:
         raise ConfigError(f"unknown visibility rule {rule!r}; allowed: {', '.join(VISIBILITY_RULES)}")
+    if rule == "shadow" and radius is not None and radius > MAX_SHADOW_RADIUS:
+        raise ValueError(f"the shadow visibility rule supports view radius <= {MAX_SHADOW_RADIUS}, got {radius}")
     return rule
 
 
@@ -147,13 +151,11 @@ def hiding_sets(rule: str = DEFAULT_RULE, radius: int = DEFAULT_RADIUS) -> tuple
     ``MAX_HIDING_SET`` cells that hides t under ``shadow_window`` with no smaller such set
     inside it (tests check that these sets reproduce ``shadow_window`` on random windows).
     """
-    checked_rule(rule)
+    checked_rule(rule, radius)
     size = 2 * radius + 1
     if rule == "ray":
         table = blocker_table(radius)
         return tuple(tuple((int(b),) for b in np.flatnonzero(table[t])) for t in range(size * size))
-    if radius > MAX_SHADOW_RADIUS:
-        raise ValueError(f"the shadow visibility rule supports view radius <= {MAX_SHADOW_RADIUS}, got {radius}")
     centre = radius * size + radius
     others = [c for c in range(size * size) if c != centre]
     found: list[list[tuple[int, ...]]] = [[] for _ in range(size * size)]
