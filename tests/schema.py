@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-PROVENANCE_KEYS = {"git_commit", "versions", "device", "compile_seconds", "run_seconds", "seeds", "command"}
+PROVENANCE_KEYS = {"git_commit", "versions", "device", "compile_seconds", "run_seconds", "seeds", "seed_batch", "command"}
 
 
 def check_results(doc: dict[str, Any], suite: str, preset: str) -> None:

@@ -46,7 +46,7 @@ def run_configuration(cfg, ctx):
     if marker:
         with open(marker, "a") as f:
             f.write(cfg.label + "\n")
-    run = ctx.run_seeds(make_train(cfg.algorithm, cfg.setting, steps), cfg.seeds)
+    run = ctx.run_seeds(make_train(cfg.algorithm, cfg.setting, steps), cfg.seeds, seed_batch=cfg.seed_batch)
     metrics = [{"loss": float(run.outputs["loss"][i]), "first_loss": float(run.outputs["first_loss"][i])}
                for i in range(len(cfg.seeds))]
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds, extras={"steps": steps})

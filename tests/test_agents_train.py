@@ -13,6 +13,7 @@ from envs import registry
 from envs.core import EnvParams, Environment
 from envs.spaces import Box
 from jaxplan.agents import TrainConfig, make_train, setting_config
+from jaxplan.runner.seeds import run_seeds
 
 
 
@@ -28,6 +29,21 @@ def test_same_seed_same_numbers_and_seeds_differ():
     np.testing.assert_array_equal(a["final_value_loss"][0], a["final_value_loss"][1])  # same key
     assert a["final_value_loss"][0] != a["final_value_loss"][2]  # another seed
     assert a["curve_steps"][0, -1] == 640 and a["curve_return"].shape == (3, 10)
+
+
+def test_a_seeds_run_does_not_depend_on_how_many_seeds_run_beside_it():
+    """XLA compiles vmap(train) differently for 1 and 8 seeds and PPO amplifies the rounding
+    (seed 4 of this run diverges by update 35 when widths differ); in batches of a fixed
+    width, seed 4 trained among 8 seeds equals seed 4 trained alone or elsewhere in a batch."""
+    config = setting_config("ppo", "cartpole", total_steps=256 * 60)
+    train = make_train(config)
+    among_eight = run_seeds(train, list(range(8)), seed_batch=2).outputs
+    alone = run_seeds(train, [4], seed_batch=2).outputs
+    second = run_seeds(train, [9, 4, 1], seed_batch=2).outputs
+    for name in among_eight:
+        np.testing.assert_array_equal(among_eight[name][4], alone[name][0], err_msg=name)
+        np.testing.assert_array_equal(among_eight[name][4], second[name][1], err_msg=name)
+    assert among_eight["final_value_loss"][4] != among_eight["final_value_loss"][5]
 
 
 @struct.dataclass

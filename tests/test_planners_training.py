@@ -157,6 +157,25 @@ def test_run_configuration_resumes_after_a_kill(tmp_path, small_data, monkeypatc
     assert (tmp_path / "out" / "training_curves.png").exists()
 
 
+def test_a_seeds_numbers_do_not_depend_on_how_many_seeds_run(tmp_path, small_data, monkeypatch):
+    """With a fixed seed_batch, seed 2 trained beside seeds 0 and 1 (batches [0, 1], [2, 2])
+    gives the same numbers as seed 2 alone ([2, 2])."""
+    train, val, test = small_data
+    sub = lambda s, n: s.replace(maps=s.maps[:n], episode=s.episode[:n], time=s.time[:n])
+    test = tuple(x[:4] for x in test)
+    monkeypatch.setattr(suite, "load_data", lambda config, data, cache: (sub(train, 64), sub(val, 16), test, None))
+    options = dict(train_mazes=12, val_mazes=4, test_mazes=4, epochs=2, hidden=4, iterations=3, batch_size=16,
+                   rollout_batch=4)
+    run = lambda seeds: suite.run_configuration(
+        Configuration("calvin-2d", "test", "calvin", "fully-observable", "reweighted", seeds, options, 2),
+        FakeContext(tmp_path / "out", tmp_path / "cache"))
+    three, alone = run((0, 1, 2)), run((2,))
+    assert len(three.metrics) == 3 and len(alone.metrics) == 1
+    for name in ("success", "spl", "val_loss", "best_epoch"):
+        assert three.metrics[2][name] == alone.metrics[0][name], name
+    assert three.metrics[0]["val_loss"] != three.metrics[2]["val_loss"]
+
+
 def test_options_are_checked():
     from jaxplan.errors import ConfigError
 

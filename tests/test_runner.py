@@ -9,11 +9,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from conftest import cli_env, fixture_suite_text
 from jaxplan.runner import results as res
 from jaxplan.runner.bench import run_suite
+from jaxplan.runner.seeds import map_seed_batches, run_seeds, seed_batches
 from jaxplan.runner.suites import load_suite_file
 from schema import check_results
 
@@ -115,6 +119,38 @@ def test_sharded_over_four_devices_gives_same_numbers(tmp_path):
             assert b["metrics"][k] == pytest.approx(a["metrics"][k], rel=1e-5, abs=1e-6)
 
 
+def test_seed_batches_pad_the_last_batch_and_keep_the_order():
+    assert [b.tolist() for b in seed_batches(5, 2)] == [[0, 1], [2, 3], [4, 4]]
+    assert [b.tolist() for b in seed_batches(2, 3)] == [[0, 1, 1]]
+    widths = []
+
+    def fn(x, shift):
+        widths.append(x["a"].shape[0])
+        return {"a": x["a"] * 10 + shift}
+
+    out = map_seed_batches(fn, {"a": jnp.arange(5)}, 1, width=2)
+    assert out["a"].tolist() == [1, 11, 21, 31, 41] and widths == [2, 2, 2]
+    run = run_seeds(lambda k: {"k": jax.random.key_data(k)}, [3, 9, 4], seed_batch=2)
+    assert run.outputs["k"].tolist() == [np.asarray(jax.random.key_data(jax.random.key(s))).tolist() for s in (3, 9, 4)]
+
+
+def test_more_seeds_leave_each_seeds_numbers_unchanged(tmp_path):
+    """``--seeds 3`` on a preset of 2 seeds: seeds 0 and 1 exactly as in the 2-seed run,
+    which ran them as one program of width 2 (as does the 3-seed run, in two batches)."""
+    p = tmp_path / "fixture.toml"
+    p.write_text(fixture_suite_text())
+    two = _run(p, tmp_path / "two")
+    assert two["provenance"]["seed_batch"] == 2
+    suite = load_suite_file(p)
+    messages = []
+    d = run_suite(suite, "smoke", tmp_path / "three", seeds=(0, 1, 2), log=messages.append)
+    three = json.loads((d / "results.json").read_text())
+    assert "x 3 seeds (2 per program)" in messages[0]
+    pick = lambda doc: {(r["algorithm"], r["setting"], r["seed"]): r["metrics"] for r in doc["records"]}
+    a, b = pick(two), pick(three)
+    assert len(b) == len(a) * 3 // 2 and all(b[k] == v for k, v in a.items())
+
+
 def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
     target = tmp_path / "f.json"
     target.write_text("old")
@@ -137,6 +173,8 @@ BAD_SUITES = {
     "bad seeds": (fixture_suite_text().replace("seeds = 2", "seeds = -1"), "seeds must be >= 1"),
     "missing module": (fixture_suite_text(module="no_such_module_xyz"), "cannot import module"),
     "bad option value": (fixture_suite_text().replace("steps = 10", "steps = -3"), "option steps must be a positive integer"),
+    "bad seed_batch": (fixture_suite_text().replace("seeds = 2", "seeds = 2\nseed_batch = 0"),
+                       "seed_batch must be a positive integer"),
     "bad subfolder": (fixture_suite_text().replace("seeds = 2", 'seeds = 2\nsubfolder = "../up"'),
                       "subfolder must be a plain folder name"),
 }

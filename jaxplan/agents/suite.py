@@ -116,7 +116,7 @@ def random_returns(env_name: str, env_kwargs: tuple[tuple[str, Any], ...], seeds
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     config = training_config(cfg.algorithm, cfg.setting, cfg.options)
     ctx.progress(f"{cfg.label}: {config.n_updates} updates of {config.rollout_size} steps, {len(cfg.seeds)} seeds")
-    run = ctx.run_seeds(make_train(config), cfg.seeds)
+    run = ctx.run_seeds(make_train(config), cfg.seeds, seed_batch=cfg.seed_batch)
     out = run.outputs
     randoms = random_returns(config.env, config.env_kwargs, tuple(int(x) for x in cfg.seeds))
     metrics = [

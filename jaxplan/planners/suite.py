@@ -13,7 +13,9 @@ Data: ``train_mazes`` training and ``val_mazes`` validation mazes with one exper
 fresh tasks (``envs.datasets.sample_tasks``) for the rollouts; all from ``data_seed`` and
 shared by the seeds, which vary the initialisation and the sample order.
 
-Seeds run as one vmapped program per epoch; after every epoch the stacked training state is
+Seeds run as one vmapped program per epoch (``cfg.seed_batch`` seeds at a time, the
+preset's seed count by default: ``jaxplan.runner.seeds.map_seed_batches``); after every
+epoch the stacked training state is
 saved under ``cache_dir/checkpoints/planners`` (keyed by configuration and seeds), so a
 killed run resumes at its last finished epoch; the file is deleted once the configuration
 is done. (The seeds are vmapped here rather than through ``ctx.run_seeds``, so that the
@@ -58,6 +60,7 @@ from jaxplan.planners import training as tr
 from jaxplan.planners.data import Samples, make_samples
 from jaxplan.planners.models import ALGORITHMS as _ALGORITHMS
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+from jaxplan.runner.seeds import first_seed_batch, map_seed_batches, seed_keys
 
 ALGORITHMS = _ALGORITHMS
 SETTINGS = MODES
@@ -154,9 +157,11 @@ def load_data(config: tr.PlannerConfig, data: Mapping[str, int], cache_dir: Path
 # ------------------------------------------------------------------------------ checkpoints
 
 
-def checkpoint_path(cache_dir: Path, config: tr.PlannerConfig, data: Mapping[str, int], seeds: tuple[int, ...]) -> Path:
+def checkpoint_path(cache_dir: Path, config: tr.PlannerConfig, data: Mapping[str, int], seeds: tuple[int, ...],
+                    seed_batch: int | None = None) -> Path:
     key = json.dumps({"version": CHECKPOINT_VERSION, "config": dataclasses.asdict(config), "data": dict(data),
-                      "seeds": list(seeds), "datasets": datasets.FORMAT_VERSION}, sort_keys=True, default=str)
+                      "seeds": list(seeds), "seed_batch": seed_batch or len(seeds),
+                      "datasets": datasets.FORMAT_VERSION}, sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
     return Path(cache_dir) / "checkpoints" / "planners" / f"{config.algorithm}-{config.setting}-{digest}.npz"
 
@@ -201,11 +206,6 @@ def _timed_compile(fn, *args):
     return compiled, time.perf_counter() - t0
 
 
-def seed_keys(seeds: tuple[int, ...]) -> jax.Array:
-    """Raw key data (n, 2) of PRNGKey(seed) per seed (as the runner's run_seeds)."""
-    return jnp.stack([jax.random.key_data(jax.random.key(int(s))) for s in seeds])
-
-
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     config, data = planner_config(cfg)
     t0 = time.perf_counter()
@@ -214,10 +214,11 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
                  f"{data['test_mazes']} test mazes ({time.perf_counter() - t0:.1f}s)")
 
     seeds = tuple(cfg.seeds)
+    width = cfg.seed_batch or len(seeds)  # seeds per compiled program (runner.seeds.map_seed_batches)
     raw_keys = seed_keys(seeds)
     init = jax.jit(jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config, train_samples.maps[0])))
-    state = init(raw_keys)
-    ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds)
+    state = map_seed_batches(init, raw_keys, width=width)
+    ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds, width)
     history: list[dict[str, list[float]]] = []
     restored = load_checkpoint(ckpt, state)
     if restored is not None:
@@ -227,11 +228,12 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     epoch_fn = jax.vmap(lambda s, trs, vas, cl: tr.train_epoch(s, config, trs, vas, cl), in_axes=(0, None, None, None))
     compile_s = 0.0
     if len(history) < config.epochs:
-        epoch_compiled, compile_s = _timed_compile(epoch_fn, state, train_samples, val_samples, curve_levels)
+        epoch_compiled, compile_s = _timed_compile(epoch_fn, first_seed_batch(state, width), train_samples,
+                                                   val_samples, curve_levels)
     epoch_seconds: list[float] = []
     for epoch in range(len(history), config.epochs):
         t = time.perf_counter()
-        state, m = epoch_compiled(state, train_samples, val_samples, curve_levels)
+        state, m = map_seed_batches(epoch_compiled, state, train_samples, val_samples, curve_levels, width=width)
         m = jax.device_get(m)
         epoch_seconds.append(time.perf_counter() - t)
         history.append({k: np.asarray(getattr(m, k), np.float64).tolist() for k in ("train_loss", "val_loss", "val_accuracy", "curve_success")})
@@ -242,10 +244,10 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
                      + f" ({epoch_seconds[-1]:.1f}s)")
 
     eval_fn = jax.vmap(lambda p, lv: tr.evaluate(p, config, *lv), in_axes=(0, None))
-    eval_compiled, c = _timed_compile(eval_fn, state.best_params, test_levels)
+    eval_compiled, c = _timed_compile(eval_fn, first_seed_batch(state.best_params, width), test_levels)
     compile_s += c
     t = time.perf_counter()
-    ev = jax.device_get(eval_compiled(state.best_params, test_levels))
+    ev = jax.device_get(map_seed_batches(eval_compiled, state.best_params, test_levels, width=width))
     eval_s = rollout_s = time.perf_counter() - t
     num_batches = -(-data["test_mazes"] // min(config.rollout_batch, data["test_mazes"]))
 
@@ -253,10 +255,10 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     if config.setting == FULLY_OBSERVABLE:
         walls, _, target = test_levels
         col_fn = jax.vmap(lambda p, w, tg: tr.collision_share(tr.scores_on_full_maps(p, config, w, tg), w), in_axes=(0, None, None))
-        col_compiled, c = _timed_compile(col_fn, state.best_params, walls, target)
+        col_compiled, c = _timed_compile(col_fn, first_seed_batch(state.best_params, width), walls, target)
         compile_s += c
         t = time.perf_counter()
-        collisions = np.asarray(col_compiled(state.best_params, walls, target))
+        collisions = np.asarray(map_seed_batches(col_compiled, state.best_params, walls, target, width=width))
         eval_s += time.perf_counter() - t
 
     train_s = float(np.sum(epoch_seconds))

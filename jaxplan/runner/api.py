@@ -15,9 +15,10 @@ and optionally ``write_artifacts(records, out_dir, preset_name, options[, extras
 ``validate_configuration(cfg)`` (raise ConfigError for bad options before anything runs).
 
 ``run_configuration`` trains/measures one (algorithm, setting, variant) for all of
-``cfg.seeds`` at once, normally through ``ctx.run_seeds(train, cfg.seeds)``, which
-vmaps ``train(key) -> metrics`` over the seeds, shards them over the local devices,
-compiles once and reports compile and run seconds separately.
+``cfg.seeds`` at once, normally through ``ctx.run_seeds(train, cfg.seeds,
+seed_batch=cfg.seed_batch)``, which vmaps ``train(key) -> metrics`` over the seeds (in
+batches of ``cfg.seed_batch``), shards them over the local devices, compiles once and
+reports compile and run seconds separately.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ class Configuration:
     variant: str
     seeds: tuple[int, ...]
     options: Mapping[str, Any] = field(default_factory=dict)
+    # How many seeds one compiled program runs at a time (None: all of them); a seed's
+    # numbers depend on it (jaxplan.runner.seeds.map_seed_batches), so it is the preset's.
+    seed_batch: int | None = None
 
     @property
     def label(self) -> str:
@@ -68,6 +72,7 @@ class RunContext(Protocol):
     out_dir: Any  # pathlib.Path of this suite's results folder
     cache_dir: Any  # pathlib.Path for datasets and checkpoints
 
-    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1) -> SeedRun: ...
+    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
+                  seed_batch: int | None = None) -> SeedRun: ...
 
     def progress(self, message: str) -> None: ...

@@ -35,7 +35,7 @@ def configuration_key(module: Any, cfg: Configuration) -> str:
     applied) or else the preset's whole options table."""
     resolve = getattr(module, "resume_options", None)
     options = resolve(cfg) if callable(resolve) else cfg.options
-    return res.configuration_key(cfg.label, {"seeds": list(cfg.seeds), "options": options})
+    return res.configuration_key(cfg.label, {"seeds": list(cfg.seeds), "seed_batch": cfg.seed_batch, "options": options})
 
 
 def output_dir(out: Path, suite: Suite, preset: str) -> Path:
@@ -53,8 +53,9 @@ class Context:
     cache_dir: Path
     log: Callable[[str], None]
 
-    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1) -> SeedRun:
-        return run_seeds(train, seeds, repeats)
+    def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
+                  seed_batch: int | None = None) -> SeedRun:
+        return run_seeds(train, seeds, repeats, seed_batch)
 
     def progress(self, message: str) -> None:
         self.log(f"    {message}")
@@ -168,7 +169,9 @@ def run_suite(
     t_start = time.perf_counter()
     n = len(configs)
     resumed = sum(1 for c in configs if c.label in partial.done)
-    log(f"[{suite.name}/{preset_name}] {n} configurations x {len(seeds_used)} seeds -> {out_dir}"
+    width = preset.seed_batch or len(seeds_used)
+    per_program = f" ({width} per program)" if width != len(seeds_used) else ""
+    log(f"[{suite.name}/{preset_name}] {n} configurations x {len(seeds_used)} seeds{per_program} -> {out_dir}"
         + (f" (resuming: {resumed} already done)" if resumed else ""))
     for i, cfg in enumerate(configs, 1):
         if cfg.label in partial.done:
@@ -213,6 +216,7 @@ def run_suite(
         "suite_file": str(suite.path.name),
         "preset_options": dict(preset.options),
         "seeds": list(seeds_used),
+        "seed_batch": preset.seed_batch,
         "compile_seconds": compile_total,
         "run_seconds": run_total,
         "wall_seconds_this_invocation": time.perf_counter() - t_start,

@@ -17,6 +17,9 @@ A suite file::
     algorithm = "..."; setting = "..."; variant = "..."; metric = "..."; min = 1.0
     [presets.NAME]
     seeds = 3                           # count (seeds 0..n-1) or an explicit list
+    seed_batch = 3                      # optional: seeds per compiled program (default:
+                                        # the seed count); `--seeds N` keeps it, so seed i's
+                                        # numbers do not change with N
     algorithms = [...]; settings = [...]; variants = [...]   # product of the three
     configurations = [{algorithm=..., setting=..., variant=...}]  # or an explicit list
     subfolder = "mjx"                   # optional: results under OUT/SUITE/mjx (smoke: "smoke")
@@ -39,7 +42,7 @@ from jaxplan.runner.api import Configuration
 
 BENCHMARKS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 KNOWN_KEYS = {"name", "description", "module", "default", "bench_preset", "table", "published", "smoke", "presets"}
-PRESET_KEYS = {"seeds", "algorithms", "settings", "variants", "configurations", "options", "description", "subfolder"}
+PRESET_KEYS = {"seeds", "seed_batch", "algorithms", "settings", "variants", "configurations", "options", "description", "subfolder"}
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,7 @@ class Preset:
     options: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
     subfolder: str = ""  # results go to OUT/SUITE/SUBFOLDER ("smoke" for the smoke preset)
+    seed_batch: int | None = None  # seeds per compiled program (None: all; a suite file's default: its seed count)
 
 
 @dataclass(frozen=True)
@@ -82,7 +86,7 @@ class Suite:
     def configurations(self, preset: Preset, seeds: tuple[int, ...] | None = None) -> list[Configuration]:
         seeds = preset.seeds if seeds is None else seeds
         return [
-            Configuration(self.name, preset.name, a, s, v, seeds, preset.options)
+            Configuration(self.name, preset.name, a, s, v, seeds, preset.options, preset.seed_batch)
             for a, s, v in preset.configurations
         ]
 
@@ -162,6 +166,9 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
         if bad:
             raise ConfigError(f"{pw}: unknown key {sorted(bad)[0]!r}; allowed: {', '.join(sorted(PRESET_KEYS))}")
         seeds = _seeds(p.get("seeds", 1), pw)
+        seed_batch = p.get("seed_batch", len(seeds))
+        if isinstance(seed_batch, bool) or not isinstance(seed_batch, int) or seed_batch < 1:
+            raise ConfigError(f"{pw}: seed_batch must be a positive integer (seeds per compiled program), got {seed_batch!r}")
         if "configurations" in p:
             confs = []
             for c in p["configurations"]:
@@ -179,7 +186,8 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
         subfolder = p.get("subfolder", "smoke" if pname == "smoke" else "")
         if not isinstance(subfolder, str) or not re.fullmatch(r"[A-Za-z0-9_.-]*", subfolder) or subfolder in (".", ".."):
             raise ConfigError(f"{pw}: subfolder must be a plain folder name (letters, digits, . _ -), got {subfolder!r}")
-        presets[pname] = Preset(pname, seeds, tuple(confs), dict(options), str(p.get("description", "")), subfolder)
+        presets[pname] = Preset(pname, seeds, tuple(confs), dict(options), str(p.get("description", "")), subfolder,
+                                seed_batch)
 
     bench_preset = data.get("bench_preset", "smoke" if "smoke" in presets else next(iter(presets)))
     if bench_preset not in presets:
