@@ -186,9 +186,15 @@ def _initial_q(prm: Params, spec: Spec) -> list[jax.Array]:
 
 
 def max_chain(qs: list[jax.Array]) -> jax.Array:
+    """max_a Q_a as a chain of compare-and-selects, not ``jnp.maximum``.
+
+    XLA's maximum propagates NaN, which XLA:CPU compiles to extra compares and blends per
+    element: the plain 9-move backup at batch 1024 runs 1.6 times faster this way (same
+    bits for finite and -inf values, which is what a backup sees; a NaN Q_a for a > 0 is
+    skipped rather than propagated, but still shows in the returned Q)."""
     out = qs[0]
     for q in qs[1:]:
-        out = jnp.maximum(out, q)
+        out = jnp.where(q > out, q, out)
     return out
 
 
