@@ -18,7 +18,8 @@ kernels, then the max over actions, K times; autograd for the backward pass; opt
 ``pip install -r benchmarks/requirements-torch.txt``; run with 1 thread or all cores,
 whichever is faster for the forward pass, option ``torch_threads``).
 
-Metrics per configuration (median of ``repeats`` timed runs after one warm-up run):
+Metrics per configuration (median of the timed runs after one warm-up run: at least
+``repeats`` of them and as many as fit in ``min_seconds``):
 ``cell_iterations_per_second`` = states * K * batch / forward seconds (states = H * W, or
 O * H * W embodied); ``forward_seconds``; for the CALVIN settings ``grad_seconds`` (forward
 + backward of a readout loss sum(w * Q) with respect to motion, availability and reward)
@@ -33,6 +34,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -53,6 +55,7 @@ OPTION_DEFAULTS: dict[str, Any] = {
     "iterations": 60,
     "size": 15,
     "repeats": 3,
+    "min_seconds": 1.0,  # keep timing each quantity until this long has passed
     "memory_iterations": [20, 60, 100],
     "memory_batch": 128,
     "grad_max_batch": 1024,  # larger batches: forward only
@@ -85,6 +88,8 @@ def validate_configuration(cfg: Configuration) -> None:
     for name in ("iterations", "size", "repeats", "memory_batch"):
         if not isinstance(o[name], int) or o[name] < 1:
             raise ConfigError(f"kernel-speed option {name} must be an int >= 1, got {o[name]!r}")
+    if isinstance(o["min_seconds"], bool) or not isinstance(o["min_seconds"], (int, float)) or o["min_seconds"] < 0:
+        raise ConfigError(f"kernel-speed option min_seconds must be a number >= 0, got {o['min_seconds']!r}")
     if not all(isinstance(k, int) and k >= 1 for k in o["memory_iterations"]):
         raise ConfigError(f"kernel-speed option memory_iterations must list ints >= 1, got {o['memory_iterations']!r}")
 
@@ -168,10 +173,24 @@ def make_problem(setting: str, batch: int, size: int, seed: int = 0) -> dict[str
 # --------------------------------------------------------------------------- timing
 
 
-def median_seconds(run: Callable[[], Any], repeats: int) -> float:
+@dataclass(frozen=True)
+class Timing:
+    """Timed runs after one warm-up run: at least ``repeats`` of them, and more until
+    ``min_seconds`` have passed (at most ``MAX_REPEATS``): a median of 3 runs of a few
+    milliseconds moved by 2x from one run of the suite to the next on this machine."""
+
+    repeats: int
+    min_seconds: float = 0.0
+
+
+MAX_REPEATS = 1000
+
+
+def median_seconds(run: Callable[[], Any], timing: Timing) -> float:
     run()  # warm-up
-    times = []
-    for _ in range(repeats):
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < timing.repeats or (time.perf_counter() - start < timing.min_seconds and len(times) < MAX_REPEATS):
         t0 = time.perf_counter()
         run()
         times.append(time.perf_counter() - t0)
@@ -221,16 +240,16 @@ def _peak_bytes(compiled) -> float:
     return float(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes)
 
 
-def run_jax(p, K, repeats, with_grad, memory_ks, progress) -> dict[str, float]:
+def run_jax(p, K, timing: Timing, with_grad, memory_ks, progress) -> dict[str, float]:
     import jax
 
     fwd, grad, args = _jax_functions(p, K)
     out: dict[str, float] = {}
     fc, out["compile_seconds"] = _compiled(fwd, args)
-    out["forward_seconds"] = median_seconds(lambda: jax.block_until_ready(fc(*args)), repeats)
+    out["forward_seconds"] = median_seconds(lambda: jax.block_until_ready(fc(*args)), timing)
     if grad is not None and with_grad:
         gc, out["grad_compile_seconds"] = _compiled(grad, args)
-        out["grad_seconds"] = median_seconds(lambda: jax.block_until_ready(gc(*args)), repeats)
+        out["grad_seconds"] = median_seconds(lambda: jax.block_until_ready(gc(*args)), timing)
     for k in memory_ks:
         for memory in ("store", "recompute"):
             progress(f"memory analysis K={k} {memory}")
@@ -284,8 +303,8 @@ def numpy_forward(p: dict[str, Any], K: int) -> np.ndarray:
     return V[0] if O == 1 else V
 
 
-def run_numpy(p, K, repeats) -> dict[str, float]:
-    return {"forward_seconds": median_seconds(lambda: numpy_forward(p, K), repeats)}
+def run_numpy(p, K, timing: Timing) -> dict[str, float]:
+    return {"forward_seconds": median_seconds(lambda: numpy_forward(p, K), timing)}
 
 
 # --------------------------------------------------------------------------- PyTorch
@@ -363,7 +382,7 @@ def torch_forward(t: dict[str, Any], K: int, motion=None, available=None, reward
     return V, Q
 
 
-def run_torch(p, K, repeats, with_grad, threads="best") -> dict[str, float]:
+def run_torch(p, K, timing: Timing, with_grad, threads="best") -> dict[str, float]:
     """PyTorch timings. ``threads="best"``: one forward run with 1 thread and with all
     cores decides (torch's OpenMP threads spin and lose badly on a busy machine)."""
     import os
@@ -388,7 +407,7 @@ def run_torch(p, K, repeats, with_grad, threads="best") -> dict[str, float]:
         threads = min(trial, key=trial.get)
     torch.set_num_threads(int(threads))
     out["torch_threads"] = float(threads)
-    out["forward_seconds"] = median_seconds(fwd, repeats)
+    out["forward_seconds"] = median_seconds(fwd, timing)
     if t["kind"] == "dense" and with_grad:
         params = [x.clone().requires_grad_(True) for x in (t["motion"], t["available"], t["reward"])]
 
@@ -398,7 +417,7 @@ def run_torch(p, K, repeats, with_grad, threads="best") -> dict[str, float]:
             _, Q = torch_forward(t, K, *params)
             (Q * t["weights"]).sum().backward()
 
-        out["grad_seconds"] = median_seconds(grad, repeats)
+        out["grad_seconds"] = median_seconds(grad, timing)
     return out
 
 
@@ -407,7 +426,8 @@ def run_torch(p, K, repeats, with_grad, threads="best") -> dict[str, float]:
 
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     o = options_of(cfg)
-    B, K, size, repeats = batch_size(cfg.variant), o["iterations"], o["size"], o["repeats"]
+    B, K, size = batch_size(cfg.variant), o["iterations"], o["size"]
+    timing = Timing(o["repeats"], float(o["min_seconds"]))
     p = make_problem(cfg.setting, B, size, seed=int(cfg.seeds[0]))
     states = p["states"]
     base = {"batch": float(B), "iterations": float(K), "states": float(states)}
@@ -424,11 +444,11 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         return ConfigurationResult([metrics] * len(cfg.seeds), 0.0, 1e-9, extras={"note": note})
     if cfg.algorithm == "jax":
         memory_ks = list(o["memory_iterations"]) if (p["kind"] == "dense" and B == o["memory_batch"]) else []
-        m = run_jax(p, K, repeats, with_grad, memory_ks, ctx.progress)
+        m = run_jax(p, K, timing, with_grad, memory_ks, ctx.progress)
     elif cfg.algorithm == "numpy":
-        m = run_numpy(p, K, repeats)
+        m = run_numpy(p, K, timing)
     else:
-        m = run_torch(p, K, repeats, with_grad and B <= o["torch_grad_max_batch"], o["torch_threads"])
+        m = run_torch(p, K, timing, with_grad and B <= o["torch_grad_max_batch"], o["torch_threads"])
     m.update(base)
     m["cell_iterations_per_second"] = states * K * B / m["forward_seconds"]
     if "grad_seconds" in m:
@@ -491,7 +511,7 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         suite.description,
         "",
         f"K = {int(iterations) if iterations else '?'} backups per run; numbers from this run "
-        "(median of the timed repeats; see results.json for provenance).",
+        "(median of the timed runs: at least `repeats`, for at least `min_seconds`; see results.json for provenance).",
         "",
         "## Targets (issue \"Speed of the hot paths\")",
         "",
