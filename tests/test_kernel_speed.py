@@ -1,0 +1,37 @@
+"""The kernel-speed suite's timing rule and option checks (benchmarks/kernel_speed.py)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from benchmarks.kernel_speed import MAX_REPEATS, Timing, median_seconds, validate_configuration
+from jaxplan.errors import ConfigError
+from jaxplan.runner.api import Configuration
+
+
+def test_median_seconds_runs_at_least_repeats_then_until_min_seconds():
+    calls = []
+    assert median_seconds(lambda: calls.append(1), Timing(repeats=3)) >= 0.0
+    assert len(calls) == 1 + 3  # warm-up + repeats, min_seconds 0
+
+    calls.clear()
+    seconds = median_seconds(lambda: (calls.append(1), time.sleep(0.01)), Timing(repeats=2, min_seconds=0.1))
+    assert 4 <= len(calls) - 1 <= 12  # about 0.1 s of 0.01-s runs, not just 2
+    assert 0.009 <= seconds < 0.05
+
+    calls.clear()
+    median_seconds(lambda: calls.append(1), Timing(repeats=1, min_seconds=60.0))
+    assert len(calls) - 1 == MAX_REPEATS  # a fast run stops at the cap, not after a minute
+
+
+@pytest.mark.parametrize("options,message", [
+    ({"min_seconds": -1}, "min_seconds must be a number >= 0"),
+    ({"min_seconds": "long"}, "min_seconds must be a number >= 0"),
+    ({"repeats": 0}, "repeats must be an int >= 1"),
+])
+def test_bad_timing_options_are_config_errors(options, message):
+    cfg = Configuration("kernel-speed", "x", "jax", "plain-9", "batch-1", (0,), options)
+    with pytest.raises(ConfigError, match=message):
+        validate_configuration(cfg)
