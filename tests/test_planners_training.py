@@ -126,13 +126,19 @@ class FakeContext:
         raise NotImplementedError
 
 
-def test_run_configuration_resumes_after_a_kill(tmp_path, small_data, monkeypatch):
+@pytest.fixture
+def tiny_suite_options(small_data, monkeypatch):
+    """The planner suite on a slice of ``small_data`` (load_data patched); its options."""
     train, val, test = small_data
     sub = lambda s, n: s.replace(maps=s.maps[:n], episode=s.episode[:n], time=s.time[:n])
     test = tuple(x[:4] for x in test)
     monkeypatch.setattr(suite, "load_data", lambda config, data, cache: (sub(train, 64), sub(val, 16), test, None))
-    options = dict(train_mazes=12, val_mazes=4, test_mazes=4, epochs=2, hidden=4, iterations=3, batch_size=16,
-                   rollout_batch=4)
+    return dict(train_mazes=12, val_mazes=4, test_mazes=4, epochs=2, hidden=4, iterations=3, batch_size=16,
+                rollout_batch=4)
+
+
+def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
+    options = tiny_suite_options
     cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0, 1), options)
     ctx = FakeContext(tmp_path / "out", tmp_path / "cache", kill_after_epoch=1)
     with pytest.raises(Killed):
@@ -157,15 +163,10 @@ def test_run_configuration_resumes_after_a_kill(tmp_path, small_data, monkeypatc
     assert (tmp_path / "out" / "training_curves.png").exists()
 
 
-def test_a_seeds_numbers_do_not_depend_on_how_many_seeds_run(tmp_path, small_data, monkeypatch):
+def test_a_seeds_numbers_do_not_depend_on_how_many_seeds_run(tmp_path, tiny_suite_options):
     """With a fixed seed_batch, seed 2 trained beside seeds 0 and 1 (batches [0, 1], [2, 2])
     gives the same numbers as seed 2 alone ([2, 2])."""
-    train, val, test = small_data
-    sub = lambda s, n: s.replace(maps=s.maps[:n], episode=s.episode[:n], time=s.time[:n])
-    test = tuple(x[:4] for x in test)
-    monkeypatch.setattr(suite, "load_data", lambda config, data, cache: (sub(train, 64), sub(val, 16), test, None))
-    options = dict(train_mazes=12, val_mazes=4, test_mazes=4, epochs=2, hidden=4, iterations=3, batch_size=16,
-                   rollout_batch=4)
+    options = tiny_suite_options
     run = lambda seeds: suite.run_configuration(
         Configuration("calvin-2d", "test", "calvin", "fully-observable", "reweighted", seeds, options, 2),
         FakeContext(tmp_path / "out", tmp_path / "cache"))
