@@ -44,7 +44,7 @@ import jax
 PROGRAMS = ("calvin-grad", "calvin-forward", "env-rollout")
 # Trace events that are not compiled ops: the runtime's own spans, Python frames, and
 # control flow (a while loop's span contains its body's ops, which are counted themselves).
-_NOT_OPS = re.compile(r"^(ThunkExecutor|\$|PjitFunction|TfrtCpu|XlaModule|Thunk:|while|conditional|call)")
+_NOT_OPS = re.compile(r"^(ThunkExecutor|CommonPjRt|PjRt|\$|PjitFunction|TfrtCpu|XlaModule|Thunk:|while|conditional|call)")
 
 
 def build(program: str, batch: int, steps: int, env_name: str) -> tuple[Callable, tuple, str]:
