@@ -16,13 +16,19 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install -q -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
-install: $(STAMP)
+# CALVIN's 2D reverse pass on CPU as a native XLA FFI kernel (jaxplan/kernels/_native.py),
+# compiled against the installed jaxlib's headers for this machine's CPU.
+NATIVE := jaxplan/kernels/native/libjaxplan_native.so
+$(NATIVE): jaxplan/kernels/native/calvin_reverse.cc $(STAMP)
+	$(BIN)/python -m jaxplan.kernels.native
+
+install: $(STAMP) $(NATIVE)
 
 # The default suites (those with `default = true`), each at its bench preset, into results/.
-bench: $(STAMP)
+bench: $(STAMP) $(NATIVE)
 	$(BIN)/jaxplan bench $(SUITES) $(if $(PRESET),--preset $(PRESET))
 
-test: $(STAMP)
+test: $(STAMP) $(NATIVE)
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 clean:

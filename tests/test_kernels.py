@@ -356,6 +356,79 @@ def test_gradient_with_respect_to_gamma_and_batched_entry():
     close(g, gr, GRAD_RTOL, GRAD_ATOL)
 
 
+# --------------------------------------------------------------------------- native CPU reverse pass
+
+
+def _native_and_xla(monkeypatch, build):
+    """``build()`` traced and run with the native reverse pass, then with XLA's form."""
+    out = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("JAXPLAN_NATIVE", flag)
+        jax.clear_caches()
+        out[flag] = jax.tree.map(np.asarray, build())
+    jax.clear_caches()
+    return out["1"], out["0"]
+
+
+def test_native_reverse_is_built_and_used_on_cpu():
+    """``make install`` builds the library; the compiled CALVIN 2D gradient calls it."""
+    from jaxplan.kernels import _native
+
+    assert _native.enabled(), "build it: python -m jaxplan.kernels.native"
+    motion, available, reward = problem(13, A=5)
+    weights = jnp.ones(reward.shape, jnp.float32)
+    grad = jax.jit(jax.grad(lambda m: loss_of(grid_value_iteration(m, available, reward, GAMMA, 5, terminal_action=4), weights)))
+    assert _native.TARGET in grad.lower(motion).as_text()
+
+
+@pytest.mark.parametrize(
+    "B,A,k,batched_motion,terminal",
+    [
+        (1, 9, 3, False, 8),  # one lane: a partial lane block
+        (21, 9, 3, False, 8),  # one full block of 16 and a partial one
+        (40, 9, 5, False, 8),  # 5x5 kernels
+        (21, 9, 3, True, 8),  # a kernel per sample (vmap over the motion)
+        (17, 17, 3, False, None),  # more actions than the permute serves, no terminal
+    ],
+)
+def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion, terminal):
+    """Same gradients (float32 rounding apart) for every input, both memory strategies."""
+    motion, available, reward = problem(14, A=A, H=5, W=6, k=k, batch=B)
+    if batched_motion:
+        motion = jnp.stack([problem(20 + b, A=A, k=k)[0] for b in range(B)])
+    weights = jnp.asarray(np.random.default_rng(6).normal(size=reward.shape), jnp.float32)
+    gamma = jnp.float32(GAMMA)
+
+    def build():
+        out = {}
+        for memory in ("store", "recompute"):
+            fn = lambda m, a, r, g: jax.vmap(
+                lambda m, a, r: grid_value_iteration(m, a, r, g, 9, terminal_action=terminal, memory=memory),
+                in_axes=(0 if batched_motion else None, 0, 0),
+            )(m, a, r)
+            out[memory] = _grads(fn, motion, available, reward, gamma, weights)
+        return out
+
+    native, xla = _native_and_xla(monkeypatch, build)
+    for memory in ("store", "recompute"):
+        for gn, gx in zip(native[memory], xla[memory]):
+            close(gn, gx, 1e-5, 1e-5)
+            assert np.abs(gx).max() > 0
+    for a, b in zip(native["store"], native["recompute"]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_native_reverse_takes_the_first_of_tied_actions(monkeypatch):
+    motion, available, reward = tied_problem()
+    weights = jnp.asarray(np.random.default_rng(3).normal(size=reward.shape), jnp.float32)
+    build = lambda: _grads(
+        lambda *a: grid_value_iteration(*a, 6, terminal_action=4), motion, available, reward, jnp.float32(GAMMA), weights
+    )
+    native, xla = _native_and_xla(monkeypatch, build)
+    for gn, gx in zip(native, xla):
+        close(gn, gx, 1e-5, 1e-5)
+
+
 # --------------------------------------------------------------------------- plain moves
 
 

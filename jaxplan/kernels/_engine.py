@@ -46,11 +46,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from jaxplan.kernels import _native
 
 MEMORY_STRATEGIES = ("store", "recompute")
 
@@ -552,6 +555,78 @@ def _last_backup_grads(V: jax.Array, Q: jax.Array, gV, gQ, prm: Params, spec: Sp
     return (_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
 
 
+def _reverse_segments(carry, segment_backward, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
+    """Run ``segment_backward(Vs, carry)`` over the segments of backups 1..K-1, last
+    first; "recompute" re-derives each segment's inputs from its stored first one."""
+    rem, seg, full = _segments(iterations - 1)
+    if full:
+        if memory == "store":
+            step = lambda carry, Vs: (segment_backward(Vs, carry), None)
+        else:
+
+            def step(carry, start):
+                _, Vs = _run_keeping_inputs(start, prm, spec, seg)
+                return segment_backward(Vs, carry), None
+
+        carry = lax.scan(step, carry, rest, reverse=True)[0]
+    if rem:
+        if memory == "recompute":
+            _, first = _run_keeping_inputs(V0, prm, spec, rem)
+        carry = segment_backward(first, carry)
+    return carry
+
+
+def _reverse_xla(carry, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
+    """(dV_0, accR, accG, finished accP) through backups K-1..1 in XLA (``_reverse``)."""
+    segment_backward = lambda Vs, carry: _segment_backward(Vs, carry, prm, spec)
+    carry = _reverse_segments(carry, segment_backward, first, rest, V0, prm, spec, iterations, memory)
+    gV, accR, accG, accP, pending = carry
+    if pending is not None:
+        accP = _finish_motion_grad(accP + _motion_grad(*pending, prm, spec))
+    return gV, accR, accG, accP
+
+
+def _uses_native(spec: Spec) -> bool:
+    """The native CPU reverse pass covers the 2D dense kind (see ``_native``)."""
+    return spec.kind == "dense" and spec.orientations == 1 and spec.sources == 1 and _native.enabled()
+
+
+def _reverse_native(carry, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
+    """``_reverse_xla`` with each segment's reverse loop in one native call (CPU, 2D)."""
+    gV, accR, accG, accP, pending = carry
+    A, H, W, B = spec.num_actions, spec.height, spec.width, spec.batch
+    dtype = gV.dtype
+    accP = _finish_motion_grad(accP + _motion_grad(*pending, prm, spec))  # (A, 1, 1, D, B)
+    D = accP.shape[3]
+    motion = (prm.motion * _successor_mask(spec, dtype)).reshape(A, D, -1)
+    coef = jnp.broadcast_to(_coefficient(prm, spec, dtype), spec.map_shape).reshape(A, H, W, B)
+    flat = (gV.reshape(H, W, B), accR.reshape(A, H, W, B), accG.reshape(A, H, W, B), accP.reshape(A, D, B))
+
+    def segment_backward(Vs, c):
+        idx = _segment_argmax(Vs, prm, spec)
+        if prm.legal is not None:  # no cotangent where the chosen action is illegal
+            ok = None
+            for a in range(A):
+                ok = jnp.where(idx == a, prm.legal[a], False if ok is None else ok)
+            idx = jnp.where(ok, idx, jnp.asarray(-1, idx.dtype))
+        L = Vs.shape[0]
+        return _native.reverse_2d(
+            Vs.reshape(L, H, W, B), idx.reshape(L, H, W, B), motion, coef, *c,
+            kernel=spec.kernel, terminal=spec.terminal,
+        )
+
+    if memory == "store":  # all stored segments in one call (same numbers: lanes are independent)
+        if rest is not None:
+            flat = segment_backward(rest.reshape((-1,) + rest.shape[2:]), flat)
+        if first is not None:
+            flat = segment_backward(first, flat)
+        gV, accR, accG, accP = flat
+    else:
+        gV, accR, accG, accP = _reverse_segments(flat, segment_backward, first, rest, V0, prm, spec, iterations, memory)
+    return (gV.reshape(spec.value_shape), accR.reshape(spec.map_shape), accG.reshape(spec.map_shape),
+            accP.reshape(A, 1, 1, D, B))
+
+
 def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residuals, cotangents):
     """Cotangents (Params, dv0) of ``forward``'s outputs (see the module docstring)."""
     gV, gQ = cotangents
@@ -570,24 +645,14 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
     else:
         first, rest, V_last, Q_last, V0 = residuals
         carry = _last_backup_grads(V_last, Q_last, gV, gQ, prm, spec)
-        rem, seg, full = _segments(iterations - 1)
-        if full:
-            if memory == "store":
-                segment = lambda carry, Vs: (_segment_backward(Vs, carry, prm, spec), None)
-            else:
-
-                def segment(carry, start):
-                    _, Vs = _run_keeping_inputs(start, prm, spec, seg)
-                    return _segment_backward(Vs, carry, prm, spec), None
-
-            carry = lax.scan(segment, carry, rest, reverse=True)[0]
-        if rem:
-            if memory == "recompute":
-                _, first = _run_keeping_inputs(V0, prm, spec, rem)
-            carry = _segment_backward(first, carry, prm, spec)
-        gV, accR, accG, accP, pending = carry
-        if pending is not None:
-            accP = accP + _motion_grad(*pending, prm, spec)
+        args = (carry, first, rest, V0, prm)
+        static = dict(spec=spec, iterations=iterations, memory=memory)
+        if _uses_native(spec):
+            gV, accR, accG, accP = lax.platform_dependent(
+                *args, cpu=partial(_reverse_native, **static), default=partial(_reverse_xla, **static)
+            )
+        else:
+            gV, accR, accG, accP = _reverse_xla(*args, **static)
     dv0 = None
     if v0 is not None:
         dv0 = _sum_to(gV, jnp.shape(v0))
@@ -610,7 +675,7 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
         target = prm.motion.shape
         if spec.per_sample_grads:
             target = target[:-1] + (spec.batch,)
-        accP = jnp.zeros(target, dtype) if accP is None else _finish_motion_grad(accP)
+        accP = jnp.zeros(target, dtype) if accP is None else accP
         d_motion = _sum_to(accP * _successor_mask(spec, dtype), target)
     return Params(d_motion, d_available, d_reward, d_gamma, None), dv0
 

@@ -67,7 +67,15 @@ def device() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         # Speed numbers depend on what else the machine was doing: 1-minute load average.
         "load_average_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        # CALVIN's 2D reverse pass on CPU: native (jaxplan.kernels._native) or XLA's form
+        "native_cpu_kernels": native_kernels(),
     }
+
+
+def native_kernels() -> bool:
+    from jaxplan.kernels import _native
+
+    return _native.enabled()
 
 
 def now() -> str:

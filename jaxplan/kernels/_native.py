@@ -1,0 +1,91 @@
+"""Native (C++, XLA FFI) reverse pass of CALVIN's 2D backup on CPU (internal).
+
+XLA:CPU compiles the forward backup well but not its reverse: the motion-kernel cotangent
+``dP(a, d) = sum_s gN(a, s) V(s + d)`` is a reduction to 81 numbers per backup, which it
+runs at a small fraction of the forward's speed (``results/kernel-speed/calvin_grad_ops.md``).
+``native/calvin_reverse.cc`` does the whole reverse of one segment of backups per call,
+lane-block by lane-block with cache-resident scratch (see its header for the equations);
+``_engine`` uses it on CPU for the 2D dense kind and keeps its XLA form everywhere else
+(GPU, embodied 3D, fixed moves) and whenever the library is not built.
+
+Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
+``native/calvin_reverse.cc`` against the FFI headers that jaxlib ships into
+``native/libjaxplan_native.so``. ``JAXPLAN_NATIVE=0`` in the environment turns the native
+path off (read when a function is traced), e.g. to compare the two forms.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import subprocess
+import warnings
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+HERE = Path(__file__).parent / "native"
+SOURCE = HERE / "calvin_reverse.cc"
+LIBRARY = HERE / "libjaxplan_native.so"
+TARGET = "jaxplan_calvin_reverse_2d"
+
+
+def compile_command() -> list[str]:
+    """The g++ command that builds ``LIBRARY`` from ``SOURCE``."""
+    return [
+        os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC",
+        "-fno-math-errno", "-isystem", jax.ffi.include_dir(), str(SOURCE), "-o", str(LIBRARY),
+    ]
+
+
+def build() -> Path:
+    """Compile the library (atomically: a failed build leaves no half-written file)."""
+    cmd = compile_command()
+    tmp = LIBRARY.with_suffix(".so.tmp")
+    cmd[-1] = str(tmp)
+    subprocess.run(cmd, check=True)
+    os.replace(tmp, LIBRARY)
+    return LIBRARY
+
+
+@lru_cache(maxsize=None)
+def _load() -> bool:
+    if not LIBRARY.exists() or LIBRARY.stat().st_mtime < SOURCE.stat().st_mtime:
+        state = "is older than its source" if LIBRARY.exists() else "is not built"
+        warnings.warn(
+            f"jaxplan: the native CPU kernel {state} (build it with `python -m jaxplan.kernels.native`,"
+            " which `make install` runs); CALVIN's 2D backward uses its slower XLA form",
+            stacklevel=2,
+        )
+        return False
+    lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxplanCalvinReverse2D), platform="cpu")
+    return True
+
+
+def enabled() -> bool:
+    """Whether traced code takes the native path on CPU (library built, not turned off)."""
+    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load()
+
+
+def reverse_2d(Vs, idxs, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int]):
+    """Backpropagate through the backups whose inputs are ``Vs`` (L, H, W, B), last first.
+
+    ``idxs`` (L, H, W, B) int8: each backup's first argmax, -1 where that action is not
+    legal; ``motion`` (A, D, Bm), zero rows for actions without successor; ``coef``
+    (A, H, W, B) = gamma * A where legal with successor, else 0. Carry: ``gV`` (H, W, B),
+    ``accR`` and ``accG`` (A, H, W, B), ``accP`` (A, D, B); returns the new carry. The
+    ``terminal`` action's accP row is left as it is (it has no successor, so no kernel).
+    """
+    outs = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (gV, accR, accG, accP))
+    call = jax.ffi.ffi_call(
+        TARGET, outs, vmap_method="sequential", input_output_aliases={4: 0, 5: 1, 6: 2, 7: 3}
+    )
+    return call(
+        Vs, idxs.astype(jnp.int8), motion, coef, gV, accR, accG, accP,
+        kh=int(kernel[0]), kw=int(kernel[1]), terminal=-1 if terminal is None else int(terminal),
+    )
+

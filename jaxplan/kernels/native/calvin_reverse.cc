@@ -1,0 +1,341 @@
+// Reverse pass of CALVIN's 2D backup on XLA:CPU, as an XLA FFI custom call.
+//
+// One call backpropagates through the L backups of one segment of the K-loop (last
+// first), for the "dense" kind with O = O' = 1 (see jaxplan/kernels/_engine.py, whose
+// XLA form computes the same quantities). Per backup, with idx the stored first argmax
+// (-1 where the chosen action is illegal: no cotangent) and gV the cotangent of its
+// output V':
+//
+//     dQ(a, s)   = [idx(s) = a] gV(s)
+//     accR(a, s) += dQ(a, s)
+//     accG(a, s) += dQ(a, s) N_a(s),        N_a(s) = sum_d P(a, d) V(s + d)
+//     gsel(s)    = gV(s) coef(idx(s), s),   coef = gamma * A (0 if illegal / terminal)
+//     accP(a, d) += sum_s [idx(s) = a] gsel(s) V(s + d)     (kept per batch lane)
+//     gV_in(s')  = sum_d P(idx(s' - d), d) gsel(s' - d)      (the new carried gV)
+//
+// Layout is batch-last, (..., H, W, B), as everywhere in the engine. Every batch lane is
+// independent (the motion kernel is shared or per lane), so the work is split into blocks
+// of kLanes = 16 lanes, each run through all L backups with its own cache-resident
+// scratch, and the blocks are spread over XLA's intra-op thread pool. A block's lanes are
+// one vector (GCC vector extensions: one AVX-512 register, two AVX2 ones); the one-hot
+// structure of dQ is used through per-lane selects, and for a shared kernel the chosen
+// action's weights are one permute per offset. Per backup there are two passes over the
+// cells: the first does everything but accP, the second accP with its sums in registers
+// (two actions at a time, the terminal action skipped: it has no kernel). Each lane's
+// arithmetic is the same whatever the segment lengths, so both memory strategies, which
+// call this per segment or once, give the same numbers.
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kLanes = 16;
+constexpr int kMaxActions = 32;
+constexpr int kMaxOffsets = 49;  // kernels up to 7x7
+
+struct Problem {
+  int64_t L, H, W, B, A, D, Bm, kh, kw, terminal;  // terminal: action without successor, or -1
+  const float* vs;      // (L, H, W, B)
+  const int8_t* idxs;   // (L, H, W, B)
+  const float* motion;  // (A, D, Bm)
+  const float* coef;    // (A, H, W, B)
+  float* gV;            // (H, W, B)        in/out
+  float* accR;          // (A, H, W, B)     in/out
+  float* accG;          // (A, H, W, B)     in/out
+  float* accP;          // (A, D, B)        in/out
+};
+
+// One vector of kLanes batch lanes (GCC/Clang vector extensions: one AVX-512 register,
+// two AVX2 ones, ...), and its integer and mask twin.
+typedef float vf __attribute__((vector_size(4 * kLanes)));
+typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
+
+inline vf Load(const float* p) {
+  vf v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline void Store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+inline vi LoadI(const int32_t* p) {
+  vi v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+// Strided (…, B) lanes [b0, b0 + n) into / out of a contiguous (…, kLanes) block; lanes
+// past n are filled with `fill` on the way in and dropped on the way out.
+template <typename T>
+void Gather(const T* src, int64_t rows, int64_t B, int64_t b0, int64_t n, T fill, T* dst) {
+  if (n == kLanes) {  // fixed-size copies: inlined vector moves
+    for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * kLanes, src + r * B + b0, kLanes * sizeof(T));
+    return;
+  }
+  for (int64_t r = 0; r < rows; ++r) {
+    std::memcpy(dst + r * kLanes, src + r * B + b0, n * sizeof(T));
+    for (int64_t l = n; l < kLanes; ++l) dst[r * kLanes + l] = fill;
+  }
+}
+template <typename T>
+void Scatter(const T* src, int64_t rows, int64_t B, int64_t b0, int64_t n, T* dst) {
+  if (n == kLanes) {
+    for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * B + b0, src + r * kLanes, kLanes * sizeof(T));
+    return;
+  }
+  for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * B + b0, src + r * kLanes, n * sizeof(T));
+}
+
+// Lanes [b0, b0 + n), n <= kLanes, of the problem through all L backups. kA, kD > 0:
+// the action and offset counts as compile-time constants (the common shapes, whose
+// loops then unroll and keep their vectors in registers); 0: read from the problem.
+template <int64_t kA, int64_t kD>
+void RunBlock(const Problem& p, int64_t b0, int64_t n) {
+  const int64_t H = p.H, W = p.W, B = p.B;
+  const int64_t A = kA ? kA : p.A, D = kD ? kD : p.D;
+  const int64_t ph = p.kh / 2, pw = p.kw / 2;
+  const int64_t Wp = W + 2 * pw, HWp = (H + 2 * ph) * Wp;
+  const int64_t HW = H * W;
+  std::vector<float> vp(HWp * kLanes, 0.0f);  // padded V of this backup
+  std::vector<float> gp(HWp * kLanes, 0.0f);  // padded cotangent of its input
+  std::vector<float> v(HW * kLanes), g(HW * kLanes), gsel(HW * kLanes);
+  std::vector<int32_t> ix(HW * kLanes);
+  std::vector<int8_t> ix8(HW * kLanes);
+  std::vector<float> acc_r(A * HW * kLanes), acc_g(A * HW * kLanes), coef(A * HW * kLanes);
+  std::vector<float> acc_p(A * D * kLanes), P(A * D * kLanes);
+  Gather(p.gV, HW, B, b0, n, 0.0f, g.data());
+  Gather(p.accR, A * HW, B, b0, n, 0.0f, acc_r.data());
+  Gather(p.accG, A * HW, B, b0, n, 0.0f, acc_g.data());
+  Gather(p.coef, A * HW, B, b0, n, 0.0f, coef.data());
+  Gather(p.accP, A * D, B, b0, n, 0.0f, acc_p.data());
+  // shared kernel: per offset, a vector holding P(a, d) in lane a (zero past the actions,
+  // so that lane 15 serves idx = -1); otherwise P(a, d) per lane
+#if defined(__clang__)
+  const bool shared = false;  // __builtin_shuffle (a run-time permute) is GCC's
+#else
+  const bool shared = p.Bm == 1 && A < kLanes;
+#endif
+  if (!shared) {
+    if (p.Bm == 1) {
+      for (int64_t k = 0; k < A * D; ++k)
+        for (int64_t l = 0; l < kLanes; ++l) P[k * kLanes + l] = p.motion[k];
+    } else {
+      Gather(p.motion, A * D, B, b0, n, 0.0f, P.data());
+    }
+  }
+  vf table[kMaxOffsets];
+  for (int64_t d = 0; d < D; ++d)
+    for (int64_t l = 0; l < kLanes; ++l) table[d][l] = shared && l < A ? p.motion[l * D + d] : 0.0f;
+  int64_t off[kMaxOffsets];  // window offsets in the padded maps
+  for (int64_t d = 0; d < D; ++d) off[d] = ((d / p.kw) * Wp + d % p.kw) * kLanes;
+
+  for (int64_t i = p.L - 1; i >= 0; --i) {
+    Gather(p.vs + i * HW * B, HW, B, b0, n, 0.0f, v.data());
+    Gather(p.idxs + i * HW * B, HW, B, b0, n, int8_t(-1), ix8.data());
+    for (int64_t k = 0; k < HW * kLanes; ++k) ix[k] = ix8[k];
+    for (int64_t h = 0; h < H; ++h)
+      std::memcpy(&vp[((h + ph) * Wp + pw) * kLanes], &v[h * W * kLanes], W * kLanes * sizeof(float));
+    std::fill(gp.begin(), gp.end(), 0.0f);
+
+    for (int64_t h = 0; h < H; ++h) {
+      for (int64_t w = 0; w < W; ++w) {
+        const int64_t s = h * W + w;
+        const float* win = vp.data() + (h * Wp + w) * kLanes;  // window origin
+        float* gwin = gp.data() + (h * Wp + w) * kLanes;
+        const vi idx = LoadI(&ix[s * kLanes]);
+        const vf gv = Load(&g[s * kLanes]);
+        const vf zero = {};
+        vf wd[kMaxOffsets], vd[kMaxOffsets];
+        vi m[kMaxActions];
+        vf c = zero;
+        for (int64_t d = 0; d < D; ++d) {
+          wd[d] = zero;
+          vd[d] = Load(win + off[d]);
+        }
+        if (i > 0) {  // the next backup's inputs, strided in memory: fetch them early
+          __builtin_prefetch(p.vs + ((i - 1) * HW + s) * B + b0);
+          __builtin_prefetch(p.idxs + ((i - 1) * HW + s) * B + b0);
+        }
+        // the chosen action's kernel weights and coefficient
+        for (int64_t a = 0; a < A; ++a) {
+          m[a] = idx == int32_t(a);
+          c = m[a] ? Load(&coef[(a * HW + s) * kLanes]) : c;
+        }
+        if (shared) {  // one permute per offset
+#if !defined(__clang__)
+          const vi sel = idx & (kLanes - 1);
+          for (int64_t d = 0; d < D; ++d) wd[d] = __builtin_shuffle(table[d], sel);
+#endif
+        } else {
+          for (int64_t a = 0; a < A; ++a) {
+            const float* Pa = &P[a * D * kLanes];
+            for (int64_t d = 0; d < D; ++d) wd[d] = m[a] ? Load(Pa + d * kLanes) : wd[d];
+          }
+        }
+        vf nv = zero;
+        for (int64_t d = 0; d < D; ++d) nv += wd[d] * vd[d];
+        const vf gs = gv * c;
+        const vf gn = gv * nv;
+        // accR, accG at the chosen action
+        for (int64_t a = 0; a < A; ++a) {
+          float* r = &acc_r[(a * HW + s) * kLanes];
+          float* q = &acc_g[(a * HW + s) * kLanes];
+          Store(r, Load(r) + (m[a] ? gv : zero));
+          Store(q, Load(q) + (m[a] ? gn : zero));
+        }
+        // transpose of N: scatter gsel through the chosen kernel
+        for (int64_t d = 0; d < D; ++d) Store(gwin + off[d], Load(gwin + off[d]) + wd[d] * gs);
+        Store(&gsel[s * kLanes], gs);
+      }
+    }
+    // motion-kernel cotangent, two actions at a time with their 2 D sums in registers
+    // (the terminal action's is never read: its kernel has no successor)
+    int64_t acts[kMaxActions], na = 0;
+    for (int64_t a = 0; a < A; ++a)
+      if (a != p.terminal) acts[na++] = a;
+    for (int64_t k = 0; k < na; k += 2) {
+      const int64_t a0 = acts[k], a1 = k + 1 < na ? acts[k + 1] : -2;
+      float* acc0 = &acc_p[a0 * D * kLanes];
+      float* acc1 = a1 >= 0 ? &acc_p[a1 * D * kLanes] : nullptr;
+      vf s0[kMaxOffsets], s1[kMaxOffsets];
+      const vf zero = {};
+      for (int64_t d = 0; d < D; ++d) {
+        s0[d] = Load(acc0 + d * kLanes);
+        s1[d] = acc1 ? Load(acc1 + d * kLanes) : zero;
+      }
+      for (int64_t h = 0; h < H; ++h) {
+        for (int64_t w = 0; w < W; ++w) {
+          const int64_t s = h * W + w;
+          const float* win = vp.data() + (h * Wp + w) * kLanes;
+          const vi idx = LoadI(&ix[s * kLanes]);
+          const vf gs = Load(&gsel[s * kLanes]);
+          const vf g0 = idx == int32_t(a0) ? gs : zero;
+          const vf g1 = idx == int32_t(a1) ? gs : zero;
+          for (int64_t d = 0; d < D; ++d) {
+            const vf x = Load(win + off[d]);
+            s0[d] += g0 * x;
+            s1[d] += g1 * x;
+          }
+        }
+      }
+      for (int64_t d = 0; d < D; ++d) {
+        Store(acc0 + d * kLanes, s0[d]);
+        if (acc1) Store(acc1 + d * kLanes, s1[d]);
+      }
+    }
+    for (int64_t h = 0; h < H; ++h)
+      std::memcpy(&g[h * W * kLanes], &gp[((h + ph) * Wp + pw) * kLanes], W * kLanes * sizeof(float));
+  }
+
+  Scatter(g.data(), HW, B, b0, n, p.gV);
+  Scatter(acc_r.data(), A * HW, B, b0, n, p.accR);
+  Scatter(acc_g.data(), A * HW, B, b0, n, p.accG);
+  Scatter(acc_p.data(), A * D, B, b0, n, p.accP);
+}
+
+// Block j of the problem: lanes [j kLanes, (j + 1) kLanes), the last one maybe partial.
+void RunBlockIndex(const Problem& p, int64_t j) {
+  const int64_t b0 = j * kLanes, n = std::min<int64_t>(kLanes, p.B - b0);
+  if (p.A == 9 && p.D == 9) return RunBlock<9, 9>(p, b0, n);
+  if (p.A == 9 && p.D == 25) return RunBlock<9, 25>(p, b0, n);
+  RunBlock<0, 0>(p, b0, n);
+}
+
+// Work shared by the caller and pool tasks; a task that starts after every block was
+// taken returns at once, so the caller never waits on a task that has not started.
+struct Shared {
+  Problem p;
+  int64_t blocks;
+  std::atomic<int64_t> next{0};
+  std::atomic<int64_t> done{0};
+};
+
+void Drain(Shared& sh) {
+  for (;;) {
+    const int64_t j = sh.next.fetch_add(1);
+    if (j >= sh.blocks) return;
+    RunBlockIndex(sh.p, j);
+    sh.done.fetch_add(1, std::memory_order_release);
+  }
+}
+
+void CopyIfNeeded(float* dst, const float* src, size_t n) {
+  if (dst != src) std::memcpy(dst, src, n * sizeof(float));
+}
+
+ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::S8> idxs,
+                   ffi::Buffer<ffi::F32> motion, ffi::Buffer<ffi::F32> coef,
+                   ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<ffi::F32> accr_in,
+                   ffi::Buffer<ffi::F32> accg_in, ffi::Buffer<ffi::F32> accp_in, int64_t kh,
+                   int64_t kw, int64_t terminal, ffi::ResultBuffer<ffi::F32> gv_out,
+                   ffi::ResultBuffer<ffi::F32> accr_out, ffi::ResultBuffer<ffi::F32> accg_out,
+                   ffi::ResultBuffer<ffi::F32> accp_out) {
+  auto vd = vs.dimensions();
+  auto md = motion.dimensions();
+  if (vd.size() != 4 || md.size() != 3 || idxs.dimensions().size() != 4)
+    return ffi::Error::InvalidArgument("calvin_reverse_2d: Vs (L, H, W, B), motion (A, D, Bm)");
+  Problem p;
+  p.L = vd[0];
+  p.H = vd[1];
+  p.W = vd[2];
+  p.B = vd[3];
+  p.A = md[0];
+  p.D = md[1];
+  p.Bm = md[2];
+  p.kh = kh;
+  p.kw = kw;
+  p.terminal = terminal;
+  if (p.A > kMaxActions || p.D != kh * kw || p.D > kMaxOffsets || (p.Bm != 1 && p.Bm != p.B))
+    return ffi::Error::InvalidArgument("calvin_reverse_2d: unsupported kernel or action count");
+  p.vs = vs.typed_data();
+  p.idxs = idxs.typed_data();
+  p.motion = motion.typed_data();
+  p.coef = coef.typed_data();
+  p.gV = gv_out->typed_data();
+  p.accR = accr_out->typed_data();
+  p.accG = accg_out->typed_data();
+  p.accP = accp_out->typed_data();
+  CopyIfNeeded(p.gV, gv_in.typed_data(), gv_in.element_count());
+  CopyIfNeeded(p.accR, accr_in.typed_data(), accr_in.element_count());
+  CopyIfNeeded(p.accG, accg_in.typed_data(), accg_in.element_count());
+  CopyIfNeeded(p.accP, accp_in.typed_data(), accp_in.element_count());
+  if (p.L == 0) return ffi::Error::Success();
+
+  auto sh = std::make_shared<Shared>();
+  sh->p = p;
+  sh->blocks = (p.B + kLanes - 1) / kLanes;
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), sh->blocks) - 1;
+  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([sh] { Drain(*sh); });
+  Drain(*sh);
+  while (sh->done.load(std::memory_order_acquire) < sh->blocks) {
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse2D, Reverse,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // Vs
+                                  .Arg<ffi::Buffer<ffi::S8>>()   // idxs
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // motion
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // coef
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // gV
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // accR
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // accG
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // accP
+                                  .Attr<int64_t>("kh")
+                                  .Attr<int64_t>("kw")
+                                  .Attr<int64_t>("terminal")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
