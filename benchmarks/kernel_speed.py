@@ -243,8 +243,12 @@ def _peak_bytes(compiled) -> float:
 def run_jax(p, K, timing: Timing, with_grad, memory_ks, progress) -> dict[str, float]:
     import jax
 
+    from jaxplan.kernels import _native
+
     fwd, grad, args = _jax_functions(p, K)
     out: dict[str, float] = {}
+    # which reverse pass the gradient ran: the native CPU kernel covers CALVIN 2D only
+    out["native_backward"] = float(p["kind"] == "dense" and p.get("orientations") == 1 and _native.enabled())
     fc, out["compile_seconds"] = _compiled(fwd, args)
     out["forward_seconds"] = median_seconds(lambda: jax.block_until_ready(fc(*args)), timing)
     if grad is not None and with_grad:
@@ -521,7 +525,12 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
     for name, cmp, thr, v in target_rows(records):
         ok = "-" if not math.isfinite(v) else ("yes" if (v >= thr if cmp == ">=" else v <= thr) else "no")
         lines.append(f"| {name} | {cmp} {_fmt(thr)} | {_fmt(v)} | {ok} |")
+    native = sorted({s for (a, s, b), m in t.items() if a == "jax" and m.get("native_backward")})
     lines += [
+        "",
+        "JAX backward: the native CPU kernel (`jaxplan/kernels/native/calvin_reverse.cc`) for "
+        + (", ".join(native) if native else "no setting")
+        + "; XLA's form (`jaxplan/kernels/_engine.py`) for the others.",
         "",
         "## Forward throughput (cell-iterations/s) and forward+backward seconds per batch",
         "",
