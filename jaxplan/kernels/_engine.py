@@ -586,33 +586,28 @@ def _reverse_xla(carry, first, rest, V0, prm: Params, spec: Spec, iterations: in
     return gV, accR, accG, accP
 
 
-def _uses_native(spec: Spec) -> bool:
+def _uses_native(prm: Params, spec: Spec) -> bool:
     """The native CPU reverse pass covers the 2D dense kind (see ``_native``)."""
-    return spec.kind == "dense" and spec.orientations == 1 and spec.sources == 1 and _native.enabled()
+    return (spec.kind == "dense" and spec.orientations == 1 and spec.sources == 1 and prm.legal is None
+            and _native.supports(spec.num_actions, spec.kernel) and _native.enabled())
 
 
 def _reverse_native(carry, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
-    """``_reverse_xla`` with each segment's reverse loop in one native call (CPU, 2D)."""
+    """``_reverse_xla`` with each segment's reverse loop in one native call (CPU, 2D),
+    which recomputes each backup's argmax from its stored input."""
     gV, accR, accG, accP, pending = carry
     A, H, W, B = spec.num_actions, spec.height, spec.width, spec.batch
     dtype = gV.dtype
     accP = _finish_motion_grad(accP + _motion_grad(*pending, prm, spec))  # (A, 1, 1, D, B)
     D = accP.shape[3]
+    maps = lambda x: jnp.broadcast_to(x, spec.map_shape).reshape(A, H, W, B)
     motion = (prm.motion * _successor_mask(spec, dtype)).reshape(A, D, -1)
-    coef = jnp.broadcast_to(_coefficient(prm, spec, dtype), spec.map_shape).reshape(A, H, W, B)
+    coef, reward = maps(_coefficient(prm, spec, dtype)), maps(prm.reward)
     flat = (gV.reshape(H, W, B), accR.reshape(A, H, W, B), accG.reshape(A, H, W, B), accP.reshape(A, D, B))
 
     def segment_backward(Vs, c):
-        idx = _segment_argmax(Vs, prm, spec)
-        if prm.legal is not None:  # no cotangent where the chosen action is illegal
-            ok = None
-            for a in range(A):
-                ok = jnp.where(idx == a, prm.legal[a], False if ok is None else ok)
-            idx = jnp.where(ok, idx, jnp.asarray(-1, idx.dtype))
-        L = Vs.shape[0]
         return _native.reverse_2d(
-            Vs.reshape(L, H, W, B), idx.reshape(L, H, W, B), motion, coef, *c,
-            kernel=spec.kernel, terminal=spec.terminal,
+            Vs.reshape(-1, H, W, B), reward, motion, coef, *c, kernel=spec.kernel, terminal=spec.terminal
         )
 
     if memory == "store":  # all stored segments in one call (same numbers: lanes are independent)
@@ -647,7 +642,7 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
         carry = _last_backup_grads(V_last, Q_last, gV, gQ, prm, spec)
         args = (carry, first, rest, V0, prm)
         static = dict(spec=spec, iterations=iterations, memory=memory)
-        if _uses_native(spec):
+        if _uses_native(prm, spec):
             gV, accR, accG, accP = lax.platform_dependent(
                 *args, cpu=partial(_reverse_native, **static), default=partial(_reverse_xla, **static)
             )

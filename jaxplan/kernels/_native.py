@@ -66,26 +66,33 @@ def _load() -> bool:
     return True
 
 
+MAX_ACTIONS, MAX_OFFSETS = 32, 49  # kMaxActions, kMaxOffsets in the source
+
+
+def supports(num_actions: int, kernel: tuple[int, int]) -> bool:
+    """Whether the native kernel handles this many actions and this kernel size."""
+    return num_actions <= MAX_ACTIONS and kernel[0] * kernel[1] <= MAX_OFFSETS
+
+
 def enabled() -> bool:
     """Whether traced code takes the native path on CPU (library built, not turned off)."""
     return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load()
 
 
-def reverse_2d(Vs, idxs, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int]):
+def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int]):
     """Backpropagate through the backups whose inputs are ``Vs`` (L, H, W, B), last first.
 
-    ``idxs`` (L, H, W, B) int8: each backup's first argmax, -1 where that action is not
-    legal; ``motion`` (A, D, Bm), zero rows for actions without successor; ``coef``
-    (A, H, W, B) = gamma * A where legal with successor, else 0. Carry: ``gV`` (H, W, B),
-    ``accR`` and ``accG`` (A, H, W, B), ``accP`` (A, D, B); returns the new carry. The
-    ``terminal`` action's accP row is left as it is (it has no successor, so no kernel).
+    ``reward`` and ``coef`` = gamma * A (zero for the terminal action) (A, H, W, B) and
+    ``motion`` (A, D, Bm), zero rows for the terminal action, define each backup's Q, whose
+    first argmax is recomputed from ``Vs``. Carry: ``gV`` (H, W, B), ``accR`` and ``accG``
+    (A, H, W, B), ``accP`` (A, D, B); returns the new carry. The ``terminal`` action's
+    accP row is left as it is (it has no successor, so no kernel).
     """
     outs = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (gV, accR, accG, accP))
     call = jax.ffi.ffi_call(
         TARGET, outs, vmap_method="sequential", input_output_aliases={4: 0, 5: 1, 6: 2, 7: 3}
     )
     return call(
-        Vs, idxs.astype(jnp.int8), motion, coef, gV, accR, accG, accP,
+        Vs, reward, motion, coef, gV, accR, accG, accP,
         kh=int(kernel[0]), kw=int(kernel[1]), terminal=-1 if terminal is None else int(terminal),
     )
-

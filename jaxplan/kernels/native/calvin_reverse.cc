@@ -1,15 +1,17 @@
 // Reverse pass of CALVIN's 2D backup on XLA:CPU, as an XLA FFI custom call.
 //
 // One call backpropagates through the L backups of one segment of the K-loop (last
-// first), for the "dense" kind with O = O' = 1 (see jaxplan/kernels/_engine.py, whose
-// XLA form computes the same quantities). Per backup, with idx the stored first argmax
-// (-1 where the chosen action is illegal: no cotangent) and gV the cotangent of its
-// output V':
+// first), for the "dense" kind with O = O' = 1 and no legality mask (see
+// jaxplan/kernels/_engine.py, whose XLA form computes the same quantities). Per backup,
+// from its stored input V and the cotangent gV of its output V' = max_a Q_a:
 //
+//     Q_a(s)     = R_a(s) + coef_a(s) N_a(s),  N_a(s) = sum_d P(a, d) V(s + d),
+//                  coef = gamma * A (0 for the terminal action, whose N is 0)
+//     idx(s)     = first argmax_a Q_a(s)       (lowest index on ties, as the forward)
 //     dQ(a, s)   = [idx(s) = a] gV(s)
 //     accR(a, s) += dQ(a, s)
-//     accG(a, s) += dQ(a, s) N_a(s),        N_a(s) = sum_d P(a, d) V(s + d)
-//     gsel(s)    = gV(s) coef(idx(s), s),   coef = gamma * A (0 if illegal / terminal)
+//     accG(a, s) += dQ(a, s) N_a(s)
+//     gsel(s)    = gV(s) coef(idx(s), s)
 //     accP(a, d) += sum_s [idx(s) = a] gsel(s) V(s + d)     (kept per batch lane)
 //     gV_in(s')  = sum_d P(idx(s' - d), d) gsel(s' - d)      (the new carried gV)
 //
@@ -20,7 +22,7 @@
 // one vector (GCC vector extensions: one AVX-512 register, two AVX2 ones); the one-hot
 // structure of dQ is used through per-lane selects, and for a shared kernel the chosen
 // action's weights are one permute per offset. Per backup there are two passes over the
-// cells: the first does everything but accP, the second accP with its sums in registers
+// cells: the first recomputes Q and its argmax and does everything but accP, the second accP with its sums in registers
 // (two actions at a time, the terminal action skipped: it has no kernel). Each lane's
 // arithmetic is the same whatever the segment lengths, so both memory strategies, which
 // call this per segment or once, give the same numbers.
@@ -45,7 +47,7 @@ constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 struct Problem {
   int64_t L, H, W, B, A, D, Bm, kh, kw, terminal;  // terminal: action without successor, or -1
   const float* vs;      // (L, H, W, B)
-  const int8_t* idxs;   // (L, H, W, B)
+  const float* reward;  // (A, H, W, B)
   const float* motion;  // (A, D, Bm)
   const float* coef;    // (A, H, W, B)
   float* gV;            // (H, W, B)        in/out
@@ -106,21 +108,21 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
   std::vector<float> vp(HWp * kLanes, 0.0f);  // padded V of this backup
   std::vector<float> gp(HWp * kLanes, 0.0f);  // padded cotangent of its input
   std::vector<float> v(HW * kLanes), g(HW * kLanes), gsel(HW * kLanes);
-  std::vector<int32_t> ix(HW * kLanes);
-  std::vector<int8_t> ix8(HW * kLanes);
-  std::vector<float> acc_r(A * HW * kLanes), acc_g(A * HW * kLanes), coef(A * HW * kLanes);
+  std::vector<int32_t> ix(HW * kLanes);  // the chosen actions
+  std::vector<float> acc_r(A * HW * kLanes), acc_g(A * HW * kLanes), coef(A * HW * kLanes), rew(A * HW * kLanes);
   std::vector<float> acc_p(A * D * kLanes), P(A * D * kLanes);
   Gather(p.gV, HW, B, b0, n, 0.0f, g.data());
   Gather(p.accR, A * HW, B, b0, n, 0.0f, acc_r.data());
   Gather(p.accG, A * HW, B, b0, n, 0.0f, acc_g.data());
   Gather(p.coef, A * HW, B, b0, n, 0.0f, coef.data());
+  Gather(p.reward, A * HW, B, b0, n, 0.0f, rew.data());
   Gather(p.accP, A * D, B, b0, n, 0.0f, acc_p.data());
-  // shared kernel: per offset, a vector holding P(a, d) in lane a (zero past the actions,
-  // so that lane 15 serves idx = -1); otherwise P(a, d) per lane
+  // shared kernel: per offset, a vector holding P(a, d) in lane a (for the permute);
+  // otherwise P(a, d) per lane
 #if defined(__clang__)
   const bool shared = false;  // __builtin_shuffle (a run-time permute) is GCC's
 #else
-  const bool shared = p.Bm == 1 && A < kLanes;
+  const bool shared = p.Bm == 1 && A <= kLanes;
 #endif
   if (!shared) {
     if (p.Bm == 1) {
@@ -138,8 +140,6 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
 
   for (int64_t i = p.L - 1; i >= 0; --i) {
     Gather(p.vs + i * HW * B, HW, B, b0, n, 0.0f, v.data());
-    Gather(p.idxs + i * HW * B, HW, B, b0, n, int8_t(-1), ix8.data());
-    for (int64_t k = 0; k < HW * kLanes; ++k) ix[k] = ix8[k];
     for (int64_t h = 0; h < H; ++h)
       std::memcpy(&vp[((h + ph) * Wp + pw) * kLanes], &v[h * W * kLanes], W * kLanes * sizeof(float));
     std::fill(gp.begin(), gp.end(), 0.0f);
@@ -149,38 +149,52 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
         const int64_t s = h * W + w;
         const float* win = vp.data() + (h * Wp + w) * kLanes;  // window origin
         float* gwin = gp.data() + (h * Wp + w) * kLanes;
-        const vi idx = LoadI(&ix[s * kLanes]);
         const vf gv = Load(&g[s * kLanes]);
         const vf zero = {};
-        vf wd[kMaxOffsets], vd[kMaxOffsets];
-        vi m[kMaxActions];
-        vf c = zero;
-        for (int64_t d = 0; d < D; ++d) {
-          wd[d] = zero;
-          vd[d] = Load(win + off[d]);
-        }
-        if (i > 0) {  // the next backup's inputs, strided in memory: fetch them early
-          __builtin_prefetch(p.vs + ((i - 1) * HW + s) * B + b0);
-          __builtin_prefetch(p.idxs + ((i - 1) * HW + s) * B + b0);
-        }
-        // the chosen action's kernel weights and coefficient
+        vf vd[kMaxOffsets], wd[kMaxOffsets];
+        for (int64_t d = 0; d < D; ++d) vd[d] = Load(win + off[d]);
+        if (i > 0) __builtin_prefetch(p.vs + ((i - 1) * HW + s) * B + b0);  // strided: fetch early
+        // Q_a = R_a + coef_a N_a and its first argmax (strict >: the lowest index on ties,
+        // as the forward's first_argmax), with N and coef at the chosen action
+        vf best = zero, nv = zero, c = zero;
+        vi idx = {};
         for (int64_t a = 0; a < A; ++a) {
-          m[a] = idx == int32_t(a);
-          c = m[a] ? Load(&coef[(a * HW + s) * kLanes]) : c;
+          const vf ra = Load(&rew[(a * HW + s) * kLanes]);
+          const vf ca = Load(&coef[(a * HW + s) * kLanes]);
+          vf na = zero, q = ra;
+          if (a != p.terminal) {
+            if (shared) {
+              for (int64_t d = 0; d < D; ++d) na += p.motion[a * D + d] * vd[d];
+            } else {
+              for (int64_t d = 0; d < D; ++d) na += Load(&P[(a * D + d) * kLanes]) * vd[d];
+            }
+            q = ra + ca * na;
+          }
+          if (a == 0) {
+            best = q, nv = na, c = ca;
+            continue;
+          }
+          const vi take = q > best;
+          best = take ? q : best;
+          nv = take ? na : nv;
+          c = take ? ca : c;
+          idx = take ? int32_t(a) : idx;
         }
+        std::memcpy(&ix[s * kLanes], &idx, sizeof idx);
+        vi m[kMaxActions];
+        for (int64_t a = 0; a < A; ++a) m[a] = idx == int32_t(a);
+        // the chosen action's kernel weights
         if (shared) {  // one permute per offset
 #if !defined(__clang__)
-          const vi sel = idx & (kLanes - 1);
-          for (int64_t d = 0; d < D; ++d) wd[d] = __builtin_shuffle(table[d], sel);
+          for (int64_t d = 0; d < D; ++d) wd[d] = __builtin_shuffle(table[d], idx);
 #endif
         } else {
+          for (int64_t d = 0; d < D; ++d) wd[d] = zero;
           for (int64_t a = 0; a < A; ++a) {
             const float* Pa = &P[a * D * kLanes];
             for (int64_t d = 0; d < D; ++d) wd[d] = m[a] ? Load(Pa + d * kLanes) : wd[d];
           }
         }
-        vf nv = zero;
-        for (int64_t d = 0; d < D; ++d) nv += wd[d] * vd[d];
         const vf gs = gv * c;
         const vf gn = gv * nv;
         // accR, accG at the chosen action
@@ -270,7 +284,7 @@ void CopyIfNeeded(float* dst, const float* src, size_t n) {
   if (dst != src) std::memcpy(dst, src, n * sizeof(float));
 }
 
-ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::S8> idxs,
+ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::F32> reward,
                    ffi::Buffer<ffi::F32> motion, ffi::Buffer<ffi::F32> coef,
                    ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<ffi::F32> accr_in,
                    ffi::Buffer<ffi::F32> accg_in, ffi::Buffer<ffi::F32> accp_in, int64_t kh,
@@ -279,7 +293,7 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<f
                    ffi::ResultBuffer<ffi::F32> accp_out) {
   auto vd = vs.dimensions();
   auto md = motion.dimensions();
-  if (vd.size() != 4 || md.size() != 3 || idxs.dimensions().size() != 4)
+  if (vd.size() != 4 || md.size() != 3 || reward.dimensions().size() != 4)
     return ffi::Error::InvalidArgument("calvin_reverse_2d: Vs (L, H, W, B), motion (A, D, Bm)");
   Problem p;
   p.L = vd[0];
@@ -295,7 +309,7 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<f
   if (p.A > kMaxActions || p.D != kh * kw || p.D > kMaxOffsets || (p.Bm != 1 && p.Bm != p.B))
     return ffi::Error::InvalidArgument("calvin_reverse_2d: unsupported kernel or action count");
   p.vs = vs.typed_data();
-  p.idxs = idxs.typed_data();
+  p.reward = reward.typed_data();
   p.motion = motion.typed_data();
   p.coef = coef.typed_data();
   p.gV = gv_out->typed_data();
@@ -325,7 +339,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse2D, Reverse,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // Vs
-                                  .Arg<ffi::Buffer<ffi::S8>>()   // idxs
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // reward
                                   .Arg<ffi::Buffer<ffi::F32>>()  // motion
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coef
                                   .Arg<ffi::Buffer<ffi::F32>>()  // gV
