@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.batch < 1 or a.steps < 1 or a.runs < 1 or a.top < 1:
         print("profile_ops: --batch, --steps, --runs and --top must be >= 1", file=sys.stderr)
         return 2
+    from jaxplan.kernels import _native
+
     fn, args, what = build(a.program, a.batch, a.steps, a.env)
     names = op_names(fn.lower(*args).compile().as_text())
     total, count, wall = profile(fn, args, a.runs)
@@ -138,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Best untraced wall time per call {wall * 1e3:.2f} ms; summed op time per call {summed * 1e3:.2f} ms "
         f"(device {jax.devices()[0].platform}, {a.runs} traced calls).",
+        "",
+        f"Native CPU reverse pass of CALVIN's 2D backup (`jaxplan.kernels._native`): {'on' if _native.enabled() else 'off'}.",
         "",
         *table(total, count, names, a.runs, a.top),
     ]
