@@ -381,6 +381,19 @@ def test_native_reverse_is_built_and_used_on_cpu():
     assert _native.TARGET in grad.lower(motion).as_text()
 
 
+def test_gpu_lowering_keeps_the_xla_reverse_pass():
+    """Lowered for CUDA (no GPU needed: jax.export), the gradient has no native call; for
+    CPU it has one (lax.platform_dependent picks the branch at lowering)."""
+    from jaxplan.kernels import _native
+
+    motion, available, reward = problem(15, A=5)
+    grad = jax.jit(jax.grad(lambda m: grid_value_iteration(m, available, reward, GAMMA, 5, terminal_action=4)[0].sum()))
+    allow = [jax.export.DisabledSafetyCheck.custom_call(_native.TARGET)]
+    cpu = jax.export.export(grad, platforms=["cpu"], disabled_checks=allow)(motion).mlir_module()
+    cuda = jax.export.export(grad, platforms=["cuda"])(motion).mlir_module()
+    assert _native.TARGET in cpu and _native.TARGET not in cuda
+
+
 @pytest.mark.parametrize(
     "B,A,k,batched_motion,terminal",
     [
