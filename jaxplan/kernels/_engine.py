@@ -40,6 +40,11 @@ chosen action's kernel weight through a chain of selects, rather than from an ar
 per-action cotangents that would have to be recomputed in each consumer. The
 motion-kernel cotangent of a backup is computed one iteration later from its carried
 per-action cotangent (``pending``) for the same reason.
+
+On CPU, the reverse loop of the 2D dense kind (CALVIN's 2D backup) runs instead as one
+native call per segment (``_native``, ``native/calvin_reverse.cc``: the same quantities,
+with the argmax recomputed there from the stored V); ``lax.platform_dependent`` keeps the
+XLA form above for every other platform.
 """
 
 from __future__ import annotations
