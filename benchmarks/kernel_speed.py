@@ -247,12 +247,12 @@ def run_jax(p, K, timing: Timing, with_grad, memory_ks, progress) -> dict[str, f
 
     fwd, grad, args = _jax_functions(p, K)
     out: dict[str, float] = {}
-    # which reverse pass the gradient ran: the native CPU kernel covers CALVIN 2D only
-    out["native_backward"] = float(p["kind"] == "dense" and p.get("orientations") == 1 and _native.enabled())
     fc, out["compile_seconds"] = _compiled(fwd, args)
     out["forward_seconds"] = median_seconds(lambda: jax.block_until_ready(fc(*args)), timing)
     if grad is not None and with_grad:
         gc, out["grad_compile_seconds"] = _compiled(grad, args)
+        # which reverse pass the timed gradient ran: read off the compiled program itself
+        out["native_backward"] = float(_native.TARGET in gc.as_text())
         out["grad_seconds"] = median_seconds(lambda: jax.block_until_ready(gc(*args)), timing)
     for k in memory_ks:
         for memory in ("store", "recompute"):
