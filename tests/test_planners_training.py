@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from envs import datasets
 from envs.navigation import NavigationEnv
@@ -106,6 +108,36 @@ def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_
     assert suite.load_checkpoint(tmp_path / "missing.npz", state) is None
 
 
+def test_cosine_schedule_equals_optax_cosine_decay_over_all_updates(small_data):
+    """``lr_schedule = "cosine"`` is optax's cosine decay over epochs x updates per epoch:
+    two epochs of ``train_epoch`` equal a plain loop of optax.adam(cosine_decay_schedule)
+    over the same batches, and differ from the constant learning rate."""
+    train, val, _ = small_data
+    config = _tiny_config(algorithm="vin", lr_schedule="cosine", learning_rate=0.05).resolved()
+    state0 = tr.init_state(jax.random.key(3), config, train.maps[0])
+    epoch = jax.jit(lambda s, c: tr.train_epoch(s, c, train, val), static_argnums=1)
+    state = epoch(epoch(state0, config)[0], config)[0]
+    flat = dataclasses.replace(config, lr_schedule="constant")
+    constant = epoch(epoch(state0, flat)[0], flat)[0]
+
+    n, b = tr._batches(train.num_samples, config.batch_size)
+    tx = optax.chain(optax.clip_by_global_norm(config.clip_norm),
+                     optax.adam(optax.cosine_decay_schedule(config.learning_rate, config.epochs * n), eps=config.adam_eps))
+    params, opt_state = state0.params, tx.init(state0.params)
+    grad = jax.jit(jax.grad(lambda p, idx: tr.loss_on_batch(p, config, train.batch(idx))[0]))
+    for e in range(config.epochs):
+        key = jax.random.fold_in(jax.random.wrap_key_data(state0.seed_key), e)
+        order = jax.random.permutation(key, train.num_samples)[: n * b].reshape(n, b)
+        for idx in order:
+            updates, opt_state = tx.update(grad(params, idx), opt_state, params)
+            params = optax.apply_updates(params, updates)
+    for x, y, c in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(params),
+                       jax.tree_util.tree_leaves(constant.params)):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-6)
+    assert not all(np.allclose(x, c, rtol=1e-3) for x, c in
+                   zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(constant.params)))
+
+
 class Killed(Exception):
     pass
 
@@ -190,6 +222,12 @@ def test_options_are_checked():
     cfg = Configuration("calvin-2d", "x", "gppn", "embodied", "reweighted", (0,), {"epochs": 3, "gppn": {"hidden": 16}})
     config, _ = suite.planner_config(cfg)
     assert (config.hidden, config.epochs, config.loss, config.beta, config.gppn_kernel, config.learning_rate) == (16, 3, "reweighted", 0.1, 5, 1e-3)
+    with pytest.raises(ConfigError, match="lr_schedule must be one of constant, cosine"):
+        suite.planner_config(Configuration("calvin-2d", "x", "calvin", "fully-observable", "standard", (0,),
+                                           {"lr_schedule": "linear"}))
+    config, _ = suite.planner_config(Configuration("calvin-2d", "x", "calvin", "fully-observable", "standard", (0,),
+                                                   {"calvin": {"lr_schedule": "cosine"}}))
+    assert config.lr_schedule == "cosine"
     config, _ = suite.planner_config(Configuration("calvin-ablation", "x", "calvin", "partially-observable", "lq+la", (0,), {}))
     assert config.loss_terms == ("lq", "la") and config.loss == "reweighted" and config.iterations == 60
 

@@ -38,6 +38,7 @@ DEFAULT_ITERATIONS = {
     "vin": {"fully-observable": 40, "partially-observable": 20, "embodied": 20},
     "gppn": {"fully-observable": 20, "partially-observable": 20, "embodied": 20},
 }
+LR_SCHEDULES = ("constant", "cosine")
 DEFAULT_LEARNING_RATE = {"calvin": 5e-3, "vin": 5e-3, "gppn": 1e-3}
 
 
@@ -59,6 +60,7 @@ class PlannerConfig:
     gamma: float = 0.99
     beta: Optional[float] = None  # 0.25 in 2D, 0.1 embodied
     learning_rate: Optional[float] = None
+    lr_schedule: str = "constant"  # or "cosine": lr * (1 + cos(pi * progress)) / 2 over all updates
     adam_eps: float = 1e-6
     clip_norm: float = 0.1
     batch_size: int = 128
@@ -76,6 +78,8 @@ class PlannerConfig:
         if self.loss not in LOSSES:
             raise ConfigError(f"unknown loss {self.loss!r}; allowed: {', '.join(LOSSES)}")
         checked_rule(self.visibility)
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; allowed: {', '.join(LR_SCHEDULES)}")
         if "lq" not in self.loss_terms or any(t not in LOSS_TERMS for t in self.loss_terms):
             raise ConfigError(f"loss_terms must include 'lq' and be among {LOSS_TERMS}, got {self.loss_terms}")
         embodied = self.setting == EMBODIED
@@ -186,6 +190,16 @@ def validation_loss(params: Any, config: PlannerConfig, samples: Samples) -> tup
     return losses.mean(), acc.mean()
 
 
+def lr_scale(config: PlannerConfig, progress: jax.Array) -> jax.Array:
+    """The learning-rate factor at ``progress`` = update index / all updates of the run:
+    1 ("constant"), or (1 + cos(pi * progress)) / 2 ("cosine", Loshchilov & Hutter's SGDR
+    without restarts). Adam's step is linear in its learning rate, so scaling the update
+    is the schedule; the optimiser state is the same for either."""
+    if config.lr_schedule == "cosine":
+        return 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.asarray(progress, jnp.float32)))
+    return jnp.array(1.0, jnp.float32)
+
+
 def train_epoch(
     state: TrainState,
     config: PlannerConfig,
@@ -202,13 +216,16 @@ def train_epoch(
     key = jax.random.fold_in(_key(state.seed_key), state.epoch)
     order = jax.random.permutation(key, train_samples.num_samples)[: n * b].reshape(n, b)
 
-    def update(carry, idx):
+    def update(carry, step):
         params, opt_state = carry
+        i, idx = step
         (loss, _), grads = jax.value_and_grad(loss_on_batch, has_aux=True)(params, config, train_samples.batch(idx))
         updates, opt_state = tx.update(grads, opt_state, params)
+        scale = lr_scale(config, (state.epoch * n + i) / (config.epochs * n))
+        updates = jax.tree_util.tree_map(lambda u: u * scale, updates)
         return (optax.apply_updates(params, updates), opt_state), loss
 
-    (params, opt_state), losses = jax.lax.scan(update, (state.params, state.opt_state), order)
+    (params, opt_state), losses = jax.lax.scan(update, (state.params, state.opt_state), (jnp.arange(n), order))
     val_loss, val_acc = validation_loss(params, config, val_samples)
     better = val_loss < state.best_val_loss
     best_params = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old), params, state.best_params)
