@@ -31,9 +31,9 @@ rollouts' time over ceil(test_mazes / rollout_batch)).
 Options (``[presets.NAME.options]``; sub-tables named after a setting, then a planner, then
 ``[PLANNER.SETTING]``, override them in that order):
 train_mazes, val_mazes, test_mazes, curve_mazes (rollouts after every epoch for the training
-curve, 0 for none), epochs, batch_size, hidden, iterations, learning_rate, lr_schedule ("constant", the default, or
-"cosine" decay to 0 over the run), rollout_batch,
-max_steps, data_seed, gppn_kernel, vin_q_channels, maze_cells (7: 15x15 grids), min_moves (15),
+curve, 0 for none), epochs, batch_size, hidden, iterations, learning_rate, lr_schedule
+("constant", the default, or "cosine" decay to 0 over the run), rollout_batch, max_steps,
+data_seed, gppn_kernel, vin_q_channels, maze_cells (7: 15x15 grids), min_moves (15),
 visibility ("ray", the default, or "shadow", the reference code's view rule: ``envs.visibility``).
 """
 
