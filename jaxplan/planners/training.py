@@ -190,13 +190,13 @@ def validation_loss(params: Any, config: PlannerConfig, samples: Samples) -> tup
     return losses.mean(), acc.mean()
 
 
-def lr_scale(config: PlannerConfig, progress: jax.Array) -> jax.Array:
-    """The learning-rate factor at ``progress`` = update index / all updates of the run:
-    1 ("constant"), or (1 + cos(pi * progress)) / 2 ("cosine", Loshchilov & Hutter's SGDR
-    without restarts). Adam's step is linear in its learning rate, so scaling the update
-    is the schedule; the optimiser state is the same for either."""
+def lr_scale(config: PlannerConfig, step: jax.Array, total_steps: int) -> jax.Array:
+    """The learning-rate factor at update ``step`` of ``total_steps``: 1 ("constant"), or
+    optax's cosine decay, (1 + cos(pi * step / total_steps)) / 2 ("cosine", Loshchilov &
+    Hutter's SGDR without restarts). Adam's step is linear in its learning rate, so scaling
+    the update is the schedule; the optimiser state is the same for either."""
     if config.lr_schedule == "cosine":
-        return 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.asarray(progress, jnp.float32)))
+        return optax.cosine_decay_schedule(1.0, total_steps)(step)
     return jnp.array(1.0, jnp.float32)
 
 
@@ -221,7 +221,7 @@ def train_epoch(
         i, idx = step
         (loss, _), grads = jax.value_and_grad(loss_on_batch, has_aux=True)(params, config, train_samples.batch(idx))
         updates, opt_state = tx.update(grads, opt_state, params)
-        scale = lr_scale(config, (state.epoch * n + i) / (config.epochs * n))
+        scale = lr_scale(config, state.epoch * n + i, config.epochs * n)
         updates = jax.tree_util.tree_map(lambda u: u * scale, updates)
         return (optax.apply_updates(params, updates), opt_state), loss
 
