@@ -1,4 +1,5 @@
-"""PPOC/DAC pieces: the option choice and the detached termination advantage."""
+"""PPOC/DAC pieces: the option choice and the detached termination advantage; the thesis
+authors' PPOC form (variant "authors")."""
 
 from __future__ import annotations
 
@@ -7,15 +8,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxplan.agents import get_algorithm, make_train, setting_config
 from jaxplan.agents.config import TrainConfig
+from jaxplan.agents.core import gae
 from jaxplan.agents.networks import ActionSpec
 from jaxplan.agents.ppoc import (
+    PPOCAuthors,
+    switch_mixed_gae,
     option_choice_probs,
     option_critic_forward,
     option_critic_init,
     termination_advantage,
     termination_loss,
 )
+from jaxplan.agents import suite as agents_suite
+from jaxplan.errors import ConfigError
+from jaxplan.runner.api import Configuration
 
 SPEC = ActionSpec(True, 2)
 CONFIG = TrainConfig(n_options=3)
@@ -66,3 +74,80 @@ def test_starts_are_excluded_from_the_termination_loss():
     prev = jnp.zeros(4, jnp.int32)
     all_starts = termination_loss(params, obs, prev, jnp.ones(4, bool), SPEC, 3, 0.01)
     assert float(all_starts) == 0.0
+
+
+# --- the thesis authors' PPOC form (variant "authors") --------------------------------------
+
+def _switch_gae_by_hand(r, q, next_q, b, pi, term, done, gamma, lam):
+    """The recursion written out with Python loops over time and options (one env)."""
+    T, O = q.shape
+    adv = np.zeros((T, O))
+    nxt = np.zeros(O)
+    for t in reversed(range(T)):
+        y = [r[t] + gamma * (1 - term[t]) * next_q[t, j] + gamma * lam * (1 - done[t]) * nxt[j] for j in range(O)]
+        mixed = sum(pi[t, j] * y[j] for j in range(O))
+        for i in range(O):
+            adv[t, i] = (1 - b[t]) * y[i] + b[t] * mixed - q[t, i]
+        nxt = adv[t].copy()
+    return adv
+
+
+def test_switch_mixed_gae_equals_the_recursion_by_hand():
+    rng = np.random.default_rng(0)
+    T, O = 5, 3
+    r, q, next_q = rng.normal(size=T), rng.normal(size=(T, O)), rng.normal(size=(T, O))
+    b = rng.uniform(size=T)
+    pi = rng.dirichlet(np.ones(O), size=T)
+    term = np.array([0, 0, 1, 0, 0.0])  # an episode ends at t = 2 ...
+    done = np.array([0, 0, 1, 0, 0.0])
+    done[4] = 1.0  # ... and one is truncated at the rollout's end
+    adv, ret = switch_mixed_gae(*(jnp.asarray(x, jnp.float32) for x in (r, q, next_q, b, pi, term, done)), 0.9, 0.8)
+    expected = _switch_gae_by_hand(r, q, next_q, b, pi, term, done, 0.9, 0.8)
+    np.testing.assert_allclose(adv, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, expected + q, rtol=1e-5, atol=1e-5)
+    # never switching, each option's advantage is the plain GAE of its own Q
+    never, _ = switch_mixed_gae(*(jnp.asarray(x, jnp.float32) for x in (r, q, next_q, 0 * b, pi, term, done)), 0.9, 0.8)
+    for i in range(O):
+        plain, _ = gae(jnp.asarray(r), jnp.asarray(q[:, i]), jnp.asarray(next_q[:, i]), jnp.asarray(term),
+                       jnp.asarray(done), 0.9, 0.8)
+        np.testing.assert_allclose(never[:, i], plain, rtol=1e-5, atol=1e-5)
+
+
+def test_authors_variant_is_ppoc_only_and_trains_reproducibly():
+    assert isinstance(get_algorithm("ppoc", "authors"), PPOCAuthors)
+    assert type(get_algorithm("ppoc")).__name__ == "PPOC"
+    with pytest.raises(ConfigError, match="ppo has no variant 'authors'; allowed: default"):
+        setting_config("ppo", "corridor-3", variant="authors")
+    with pytest.raises(ConfigError, match="allowed: default, authors"):
+        get_algorithm("ppoc", "sb3")
+    # the suite rejects the pair before anything runs
+    with pytest.raises(ConfigError, match="ppo has no variant 'authors'"):
+        agents_suite.validate_configuration(Configuration("soap-corridor", "x", "ppo", "corridor-3", "authors", (0,), {}))
+    agents_suite.validate_configuration(Configuration("soap-corridor", "x", "ppoc", "corridor-3", "authors", (0,), {}))
+    config = setting_config("ppoc", "corridor-3", variant="authors", total_steps=640)
+    run = jax.jit(jax.vmap(make_train(config)))
+    keys = jax.vmap(jax.random.key)(np.array([1, 2]))
+    a, b = (jax.tree.map(np.asarray, run(keys)) for _ in range(2))
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        assert np.all(np.isfinite(a[name])), name
+    default = jax.tree.map(np.asarray, jax.jit(jax.vmap(make_train(config.replace(variant="default"))))(keys))
+    assert not np.array_equal(a["final_value_loss"], default["final_value_loss"])
+
+
+def test_authors_switch_at_a_start_redraws_the_next_option():
+    """At an episode start the option is drawn from pi_Omega and the switch is forced to 1,
+    so the option carried to step 1 is a fresh draw: with pi_Omega putting all mass on one
+    option, both the acting and the carried option are that option."""
+    config = TrainConfig(algorithm="ppoc", variant="authors", n_options=3)
+    agent = PPOCAuthors()
+    params = agent.init_params(jax.random.key(0), 5, SPEC, config)
+    params["option"]["b"] = jnp.asarray([-50.0, 50.0, -50.0])  # pi_Omega = onehot(1)
+    params["switch"]["b"] = jnp.asarray([-50.0])  # b(s) ~ 0 away from starts
+    obs = jnp.zeros(5)
+    _, memory, record = agent.act(params, agent.initial_memory(config, SPEC), obs, jax.random.key(1), config, SPEC, False)
+    assert int(record["option"]) == 1 and float(record["switch"]) == 1.0 and int(memory["option"]) == 1
+    # later steps keep the carried option (b ~ 0) whatever pi_Omega says
+    _, memory2, record2 = agent.act(params, {"option": jnp.int32(2), "start": jnp.bool_(False)}, obs,
+                                    jax.random.key(2), config, SPEC, False)
+    assert int(record2["option"]) == 2 and int(memory2["option"]) == 2 and float(record2["switch"]) < 1e-6

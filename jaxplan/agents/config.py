@@ -14,6 +14,9 @@ from flax import struct
 from jaxplan.errors import ConfigError
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac")
+# Forms of an algorithm besides its "default" one: PPOC as the thesis authors' code trains
+# it (jaxplan.agents.ppoc.PPOCAuthors).
+ALGORITHM_VARIANTS: dict[str, tuple[str, ...]] = {"ppoc": ("default", "authors")}
 CORRIDOR_STEPS: dict[int, int] = {3: 8_000, 10: 40_000, 20: 100_000}
 # MuJoCo settings -> the registry name of the MJX task (envs/mjx, Gymnasium v5 definitions)
 MUJOCO_TASKS: dict[str, str] = {
@@ -33,6 +36,7 @@ class TrainConfig:
 
     # --- structure (static) ---
     algorithm: str = _static("ppo")
+    variant: str = _static("default")  # the algorithm's form (ALGORITHM_VARIANTS)
     env: str = _static("Corridor-v0")
     env_kwargs: tuple[tuple[str, Any], ...] = _static(())  # e.g. (("length", 3),)
     total_steps: int = _static(8_000)  # rounded up to whole rollouts, as SB3 does
@@ -74,6 +78,9 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         if self.algorithm not in ALGORITHMS:
             raise ConfigError(f"unknown algorithm {self.algorithm!r}; allowed: {', '.join(ALGORITHMS)}")
+        variants = ALGORITHM_VARIANTS.get(self.algorithm, ("default",))
+        if self.variant not in variants:
+            raise ConfigError(f"{self.algorithm} has no variant {self.variant!r}; allowed: {', '.join(variants)}")
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "n_options"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -12,6 +12,9 @@ GAE runs on the sampled option's Q(s_t, z_t). Loss: PPO clip on log pi(a|s, z_t)
 vf_coef * MSE on Q(s_t, z_t), option-policy loss -log pi_Omega(z_t|s_t) A, option entropy
 bonus 0.01, and the termination loss beta(s_t, z_{t-1}) * [Q(s_t, z_{t-1}) - V_Omega(s_t) + 0.01]
 with the bracket (the termination advantage) detached.
+
+``PPOCAuthors`` (variant "authors") is PPOC as the thesis authors' repository trains it,
+whose published PPOC numbers differ from this form's (its docstring lists how).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
-from jaxplan.agents.core import Algorithm, Transition, gae, normalize, ppo_clip_objective
+from jaxplan.agents.core import Algorithm, Transition, expand_like, gae, normalize, ppo_clip_objective
 from jaxplan.agents.networks import ActionSpec, Params
 
 
@@ -139,3 +142,137 @@ class PPOC(OptionCriticAgent):
                 - config.option_ent_coef * option_entropy + term_loss)
         return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
                       "option_loss": option_loss, "termination_loss": term_loss}
+
+
+# --- the thesis authors' PPOC (their repository's form, variant "authors") ----------------
+
+def authors_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
+    """Policy, value and a third "option" MLP (2 x 64 tanh each); on the option MLP the
+    policy over options Linear(-> O) and one switch unit Linear(-> 1) (orthogonal gain 1),
+    on the policy MLP the intra-option heads Linear(-> O A) (gain 0.01), on the value MLP
+    Q(s, .) Linear(-> O) (gain 1)."""
+    O, width = config.n_options, config.hidden[-1]
+    ks = jax.random.split(key, 7)
+    return {
+        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
+        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
+        "trans": nn.mlp_init(ks[2], obs_dim, config.hidden),
+        "head": nn.head_init(ks[3], width, spec, O, gain=0.01),
+        "option": nn.dense_init(ks[4], width, O, gain=1.0),
+        "switch": nn.dense_init(ks[5], width, 1, gain=1.0),
+        "q": nn.dense_init(ks[6], width, O, gain=1.0),
+    }
+
+
+def authors_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
+    """(action dists (..., O, n), log pi_Omega(.|s) (..., O), switch probability (...), Q (..., O))."""
+    dist = nn.head_apply(params["head"], nn.mlp(params["pi"], obs), spec, n_options)
+    latent = nn.mlp(params["trans"], obs)
+    log_option_policy = jax.nn.log_softmax(nn.dense(params["option"], latent), axis=-1)
+    switch = jax.nn.sigmoid(nn.dense(params["switch"], latent))[..., 0]
+    q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
+    return dist, log_option_policy, switch, q
+
+
+def switch_mixed_gae(
+    rewards: jax.Array,
+    q: jax.Array,
+    next_q: jax.Array,
+    switch: jax.Array,
+    option_policy: jax.Array,
+    terminated: jax.Array,
+    done: jax.Array,
+    gamma: float | jax.Array,
+    gae_lambda: float | jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Per-option GAE through the authors' option switch, backwards over time (axis 0):
+
+    y_t(j) = r_t + gamma (1 - term_t) Q(s_{t+1}, j) + gamma lambda (1 - done_t) A_{t+1}(j)
+    A_t(i) = (1 - b_t) y_t(i) + b_t sum_j pi_Omega(j|s_t) y_t(j) - Q(s_t, i),   A_T = 0,
+
+    b_t the switch probability after step t (1 at an episode start), with which the next
+    option is redrawn from pi_Omega(.|s_t). Shapes: q/next_q/option_policy (T, *B, O),
+    the others (T, *B). Returns (A, A + Q), both (T, *B, O).
+    """
+    r = expand_like(rewards, q)
+    not_term = 1.0 - expand_like(terminated, q).astype(q.dtype)
+    not_done = 1.0 - expand_like(done, q).astype(q.dtype)
+    b = expand_like(switch, q)
+    bootstrap = r + gamma * not_term * next_q
+
+    def backward(next_adv, inputs):
+        base, v, nd, bt, pi = inputs
+        y = base + gamma * gae_lambda * nd * next_adv
+        adv = (1.0 - bt) * y + bt * jnp.sum(pi * y, axis=-1, keepdims=True) - v
+        return adv, adv
+
+    _, adv = jax.lax.scan(backward, jnp.zeros_like(q[0]), (bootstrap, q, not_done, b, option_policy), reverse=True)
+    return adv, adv + q
+
+
+class PPOCAuthors(Algorithm):
+    """PPOC as the thesis authors' code trains it (their ``ppoc`` package; the thesis'
+    published PPOC numbers come from it), which departs from the Option-Critic form of
+    ``PPOC`` above (options.md) in four ways:
+
+    - one switch probability b(s_t) per state, not a termination per option, applied after
+      acting: z_{t+1} = z_t with probability 1 - b(s_t), else z_{t+1} ~ pi_Omega(.|s_t);
+      at an episode start z_0 ~ pi_Omega(.|s_0) and b is 1;
+    - b and pi_Omega sit on a third MLP of their own;
+    - advantages are per option through the switch (``switch_mixed_gae``), and the sampled
+      option's, normalised per minibatch (A), drive every loss;
+    - the switch loss is mean b(s_t) A (no Q-based termination advantage, no margin), the
+      option loss -mean log pi_Omega(z_t|s_t) A, with no option entropy bonus.
+
+    Greedy evaluation takes the most likely option and action and switches when b >= 1/2.
+    """
+
+    name = "ppoc"
+
+    def init_params(self, key, obs_dim, spec, config):
+        return authors_init(key, obs_dim, spec, config)
+
+    def initial_memory(self, config, spec):
+        return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
+
+    def act(self, params, memory, obs, key, config, spec, greedy):
+        dist, log_option_policy, switch, q = authors_forward(params, obs, spec, config.n_options)
+        k_first, k_action, k_switch, k_next = jax.random.split(key, 4)
+
+        def draw(k):
+            return (jnp.argmax(log_option_policy) if greedy else jax.random.categorical(k, log_option_policy)).astype(jnp.int32)
+
+        start = memory["start"]
+        option = jnp.where(start, draw(k_first), memory["option"])
+        action = nn.mode_head(dist, option, spec) if greedy else nn.sample_head(k_action, params["head"], dist, option, spec)
+        logp = nn.log_prob(params["head"], dist, action, spec)[option]
+        b = jnp.where(start, 1.0, switch)
+        switched = (b >= 0.5) if greedy else jax.random.bernoulli(k_switch, b)
+        option_next = jnp.where(switched, draw(k_next), option)
+        record = {"value": q, "logp": logp, "option": option, "switch": b,
+                  "option_policy": jnp.exp(log_option_policy)}
+        return action, {"option": option_next, "start": jnp.zeros((), bool)}, record
+
+    def value(self, params, memory, obs, config, spec):
+        return authors_forward(params, obs, spec, config.n_options)[3]
+
+    def prepare(self, traj: Transition, next_values, config):
+        rec = traj.record
+        adv, ret = switch_mixed_gae(traj.reward, rec["value"], next_values, rec["switch"], rec["option_policy"],
+                                    traj.terminated, traj.done, config.gamma, config.gae_lambda)
+        return {"obs": traj.obs, "action": traj.action, "logp": rec["logp"], "option": rec["option"],
+                "adv": _pick(adv, rec["option"]), "ret": _pick(ret, rec["option"])}
+
+    def loss(self, params, batch, config, spec, clip):
+        dist, log_option_policy, switch, q = authors_forward(params, batch["obs"], spec, config.n_options)
+        option = batch["option"]
+        logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
+        adv = normalize(batch["adv"])
+        policy_loss = -ppo_clip_objective(jnp.exp(logp - batch["logp"]), adv, clip).mean()
+        value_loss = jnp.mean((batch["ret"] - _pick(q, option)) ** 2)
+        switch_loss = jnp.mean(switch * adv)
+        option_loss = -jnp.mean(_pick(log_option_policy, option) * adv)
+        ent = _pick(nn.entropy(params["head"], dist, spec), option).mean()
+        loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * ent + switch_loss + option_loss
+        return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
+                      "option_loss": option_loss, "termination_loss": switch_loss}

@@ -9,6 +9,9 @@ policy's mean return over 100 episodes of the same setting, from the seed's own 
 learning curve of every seed, throughput (environment steps per second summed over seeds, compile time apart) and the
 full training configuration.
 
+Variants: "default" for every agent; "authors" for PPOC only, as the thesis authors' code
+trains it (``jaxplan.agents.ppoc.PPOCAuthors``).
+
 Preset options (all optional): ``total_steps`` (int, replaces the thesis' budget),
 ``steps_scale`` (float, multiplies it), ``eval_envs`` (int), ``n_options`` (int).
 """
@@ -28,13 +31,14 @@ from jaxplan.agents.train import make_train
 from jaxplan.errors import ConfigError
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 
-VARIANTS: tuple[str, ...] = ("default",)
+VARIANTS: tuple[str, ...] = ("default", "authors")  # "authors": PPOC only (config.ALGORITHM_VARIANTS)
 OPTIONS: dict[str, type] = {"total_steps": int, "steps_scale": float, "eval_envs": int, "n_options": int}
 LABELS = {"ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP", "ppoem": "PPOEM", "ppo-lstm": "PPO-LSTM", "dac": "DAC"}
 
 
-def training_config(algorithm: str, setting: str, options: Mapping[str, Any]) -> TrainConfig:
-    """The thesis' configuration for (algorithm, setting), adjusted by the preset options."""
+def training_config(algorithm: str, setting: str, options: Mapping[str, Any], variant: str = "default") -> TrainConfig:
+    """The thesis' configuration for (algorithm, setting) in form ``variant``, adjusted by
+    the preset options."""
     unknown = sorted(set(options) - set(OPTIONS))
     if unknown:
         raise ConfigError(f"unknown option {unknown[0]!r}; allowed: {', '.join(OPTIONS)}")
@@ -44,7 +48,7 @@ def training_config(algorithm: str, setting: str, options: Mapping[str, Any]) ->
             isinstance(value, int) and not isinstance(value, bool))
         if not ok or value <= 0:
             raise ConfigError(f"option {name} must be a positive {kind.__name__}, got {value!r}")
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = {"variant": variant}
     if "eval_envs" in options:
         overrides["eval_envs"] = int(options["eval_envs"])
     if "n_options" in options:
@@ -53,6 +57,11 @@ def training_config(algorithm: str, setting: str, options: Mapping[str, Any]) ->
     steps = int(options.get("total_steps", config.total_steps))
     steps = max(int(round(steps * float(options.get("steps_scale", 1.0)))), config.rollout_size)
     return config.replace(total_steps=steps).validate()
+
+
+def validate_configuration(cfg: Configuration) -> None:
+    """Raise ConfigError for a bad (algorithm, variant) pair or option before anything runs."""
+    training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
 
 
 RANDOM_EPISODES = 100
@@ -114,7 +123,7 @@ def random_returns(env_name: str, env_kwargs: tuple[tuple[str, Any], ...], seeds
 
 
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
-    config = training_config(cfg.algorithm, cfg.setting, cfg.options)
+    config = training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
     ctx.progress(f"{cfg.label}: {config.n_updates} updates of {config.rollout_size} steps, {len(cfg.seeds)} seeds")
     run = ctx.run_seeds(make_train(config), cfg.seeds, seed_batch=cfg.seed_batch)
     out = run.outputs
@@ -196,6 +205,8 @@ def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: 
         by.setdefault((r["setting"], r["algorithm"]), []).append(r["metrics"])
     settings = list(dict.fromkeys(r["setting"] for r in records))
     algorithms = [a for a in ALGORITHMS if any(k[1] == a for k in by)]
+    if len(algorithms) < 2:  # a score against the best of one agent says nothing
+        return text
     randoms = {s: [m.get("random_return") for (s2, _), ms in by.items() if s2 == s for m in ms] for s in settings}
     if not any(v is not None for vs in randoms.values() for v in vs):
         return text
