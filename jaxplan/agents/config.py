@@ -26,6 +26,14 @@ MUJOCO_TASKS: dict[str, str] = {
 SETTINGS: tuple[str, ...] = tuple(f"corridor-{n}" for n in CORRIDOR_STEPS) + ("cartpole",) + tuple(MUJOCO_TASKS)
 
 
+def check_variant(algorithm: str, variant: str) -> str:
+    """``variant`` if ``algorithm`` has that form (``ALGORITHM_VARIANTS``), else ConfigError."""
+    variants = ALGORITHM_VARIANTS.get(algorithm, ("default",))
+    if variant not in variants:
+        raise ConfigError(f"{algorithm} has no variant {variant!r}; allowed: {', '.join(variants)}")
+    return variant
+
+
 def _static(default: Any) -> Any:
     return struct.field(pytree_node=False, default=default)
 
@@ -78,9 +86,7 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         if self.algorithm not in ALGORITHMS:
             raise ConfigError(f"unknown algorithm {self.algorithm!r}; allowed: {', '.join(ALGORITHMS)}")
-        variants = ALGORITHM_VARIANTS.get(self.algorithm, ("default",))
-        if self.variant not in variants:
-            raise ConfigError(f"{self.algorithm} has no variant {self.variant!r}; allowed: {', '.join(variants)}")
+        check_variant(self.algorithm, self.variant)
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "n_options"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -13,8 +13,8 @@ vf_coef * MSE on Q(s_t, z_t), option-policy loss -log pi_Omega(z_t|s_t) A, optio
 bonus 0.01, and the termination loss beta(s_t, z_{t-1}) * [Q(s_t, z_{t-1}) - V_Omega(s_t) + 0.01]
 with the bracket (the termination advantage) detached.
 
-``PPOCAuthors`` (variant "authors") is PPOC as the thesis authors' repository trains it,
-whose published PPOC numbers differ from this form's (its docstring lists how).
+``PPOCAuthors`` (variant "authors") is PPOC as the thesis authors' repository trains it
+(its docstring lists how that differs), to compare with the thesis' PPOC numbers.
 """
 
 from __future__ import annotations
@@ -211,9 +211,8 @@ def switch_mixed_gae(
 
 
 class PPOCAuthors(Algorithm):
-    """PPOC as the thesis authors' code trains it (their ``ppoc`` package; the thesis'
-    published PPOC numbers come from it), which departs from the Option-Critic form of
-    ``PPOC`` above (options.md) in four ways:
+    """PPOC as the SOAP authors' public repository trains it (its ``ppoc`` package), which
+    departs from the Option-Critic form of ``PPOC`` above (options.md) in four ways:
 
     - one switch probability b(s_t) per state, not a termination per option, applied after
       acting: z_{t+1} = z_t with probability 1 - b(s_t), else z_{t+1} ~ pi_Omega(.|s_t);

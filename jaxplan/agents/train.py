@@ -8,7 +8,7 @@ from typing import Callable
 import jax
 
 from jaxplan.agents import core
-from jaxplan.agents.config import ALGORITHM_VARIANTS, ALGORITHMS, TrainConfig
+from jaxplan.agents.config import ALGORITHMS, TrainConfig, check_variant
 from jaxplan.agents.core import Algorithm
 from jaxplan.errors import ConfigError
 
@@ -29,9 +29,7 @@ def get_algorithm(name: str, variant: str = "default") -> Algorithm:
     (``ALGORITHM_VARIANTS``)."""
     if name not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {name!r}; allowed: {', '.join(ALGORITHMS)}")
-    variants = ALGORITHM_VARIANTS.get(name, ("default",))
-    if variant not in variants:
-        raise ConfigError(f"{name} has no variant {variant!r}; allowed: {', '.join(variants)}")
+    check_variant(name, variant)
     module_name, class_name = _ALGORITHM_CLASSES[name if variant == "default" else f"{name}/{variant}"].split(":")
     return getattr(importlib.import_module(module_name), class_name)()
 
