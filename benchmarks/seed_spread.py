@@ -7,7 +7,7 @@ settings (``setting_config``, as the suites do) through ``run_seeds`` in batches
 ``--seed-batch`` (the suites' width is 5), and writes the per-seed returns, their mean,
 the share at or above ``--threshold``, and the distribution of a 5-seed mean (every
 disjoint block of 5 consecutive seeds) with provenance to
-``results/<suite>/seed_spread_<algorithm>_<setting>.json``::
+``results/<suite>/seed_spread_<algorithm>[-<variant>]_<setting>.json``::
 
     .venv/bin/python -m benchmarks.seed_spread ppo cartpole --seeds 100 --threshold 475
 
@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("algorithm", help=f"one of {', '.join(ALGORITHMS)}")
     parser.add_argument("setting", help=f"one of {', '.join(SETTINGS)}")
+    parser.add_argument("--variant", default="default", help="the algorithm's form (e.g. ppoc: authors)")
     parser.add_argument("--seeds", type=int, default=100)
     parser.add_argument("--seed-batch", type=int, default=5)
     parser.add_argument("--threshold", type=float, required=True, help="the target return (e.g. 475 for CartPole)")
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.seeds < 5 or args.seed_batch < 1:
             raise ConfigError(f"--seeds must be >= 5 and --seed-batch >= 1, got {args.seeds} and {args.seed_batch}")
-        config = setting_config(args.algorithm, args.setting)
+        config = setting_config(args.algorithm, args.setting, variant=args.variant)
     except ConfigError as e:
         print(f"seed_spread: error: {e}", file=sys.stderr)
         return 2
@@ -77,14 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     returns = np.asarray(run.outputs["return"], np.float64)
     greedy = np.asarray(run.outputs["greedy_return"], np.float64)
     result = {
-        "algorithm": args.algorithm, "setting": args.setting, "seed_batch": args.seed_batch,
+        "algorithm": args.algorithm, "variant": args.variant, "setting": args.setting, "seed_batch": args.seed_batch,
         "metric": "return: mean of the last 100 training episodes", "threshold": args.threshold,
         "return": summary(returns, args.threshold), "greedy_return": summary(greedy, args.threshold),
         "returns": [float(x) for x in returns], "greedy_returns": [float(x) for x in greedy],
         "provenance": {**prov, "finished": now(), "compile_seconds": run.compile_seconds,
                        "run_seconds": run.run_seconds, "seeds": list(range(args.seeds))},
     }
-    out = Path(args.out) / suite_of(args.setting) / f"seed_spread_{args.algorithm}_{args.setting}.json"
+    form = "" if args.variant == "default" else f"-{args.variant}"
+    out = Path(args.out) / suite_of(args.setting) / f"seed_spread_{args.algorithm}{form}_{args.setting}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, to_json(result) + "\n")
     s = result["return"]

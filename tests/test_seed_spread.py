@@ -28,3 +28,5 @@ def test_cli_writes_per_seed_returns_and_rejects_bad_input(tmp_path: Path, capsy
     assert all(-1.0 <= r <= 1.0 for r in out["returns"]) and out["return"]["at_or_above_threshold"] == 0
     assert seed_spread.main(["ppo", "nope", "--threshold", "1"]) == 2
     assert "unknown setting 'nope'" in capsys.readouterr().err
+    assert seed_spread.main(["ppo", "corridor-3", "--variant", "authors", "--threshold", "1"]) == 2
+    assert "ppo has no variant 'authors'" in capsys.readouterr().err
