@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from jaxplan.agents import networks as nn
 from jaxplan.agents.core import Algorithm, Transition, expand_like, gae, normalize, ppo_clip_objective
 from jaxplan.agents.networks import ActionSpec, Params
+from jaxplan.agents.soap import option_gae
 
 
 def option_critic_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
@@ -191,23 +192,15 @@ def switch_mixed_gae(
     A_t(i) = (1 - b_t) y_t(i) + b_t sum_j pi_Omega(j|s_t) y_t(j) - Q(s_t, i),   A_T = 0,
 
     b_t the switch probability after step t (1 at an episode start), with which the next
-    option is redrawn from pi_Omega(.|s_t). Shapes: q/next_q/option_policy (T, *B, O),
-    the others (T, *B). Returns (A, A + Q), both (T, *B, O).
+    option is redrawn from pi_Omega(.|s_t). This is SOAP's per-option GAE
+    (``soap.option_gae``) with the option transition P(j|i) = (1 - b) [i = j] + b pi_Omega(j),
+    whose rows sum to one. Shapes: q/next_q/option_policy (T, *B, O), the others (T, *B).
+    Returns (A, A + Q), both (T, *B, O).
     """
-    r = expand_like(rewards, q)
-    not_term = 1.0 - expand_like(terminated, q).astype(q.dtype)
-    not_done = 1.0 - expand_like(done, q).astype(q.dtype)
-    b = expand_like(switch, q)
-    bootstrap = r + gamma * not_term * next_q
-
-    def backward(next_adv, inputs):
-        base, v, nd, bt, pi = inputs
-        y = base + gamma * gae_lambda * nd * next_adv
-        adv = (1.0 - bt) * y + bt * jnp.sum(pi * y, axis=-1, keepdims=True) - v
-        return adv, adv
-
-    _, adv = jax.lax.scan(backward, jnp.zeros_like(q[0]), (bootstrap, q, not_done, b, option_policy), reverse=True)
-    return adv, adv + q
+    b = expand_like(switch, q)[..., None]
+    transition = (1.0 - b) * jnp.eye(q.shape[-1], dtype=q.dtype) + b * option_policy[..., None, :]
+    adv, ret, _ = option_gae(rewards, q, next_q, transition, terminated, done, gamma, gae_lambda)
+    return adv, ret
 
 
 class PPOCAuthors(Algorithm):
