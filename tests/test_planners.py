@@ -509,3 +509,31 @@ def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out
     theirs = jax.grad(lambda x, k: jnp.sum(w * reference(x, k)), argnums=(0, 1))(x, k)
     for a, b in zip(ours, theirs):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel_size,channels_in,channels_out", [(3, 3, 16), (1, 16, 10), (3, 5, 1), (5, 2, 3)])
+def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_size, channels_in, channels_out):
+    """models.Conv (one matrix product over patches) draws the same parameters as
+    flax.linen.Conv with SAME padding from the same key, and computes the same outputs and
+    gradients (input, kernel, bias) on random inputs."""
+    import flax.linen as nn
+
+    from jaxplan.planners.models import Conv
+
+    rng = np.random.default_rng(kernel_size * 100 + channels_in * 10 + channels_out)
+    x = jnp.asarray(rng.normal(size=(3, 11, 13, channels_in)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(3, 11, 13, channels_out)), jnp.float32)
+    ours_module = Conv(channels_out, (kernel_size, kernel_size))
+    flax_module = nn.Conv(channels_out, (kernel_size, kernel_size), padding="SAME")
+    params = ours_module.init(jax.random.key(7), x)
+    flax_params = flax_module.init(jax.random.key(7), x)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(flax_params)):
+        np.testing.assert_array_equal(a, b)
+    # A non-zero bias, so that its gradient and its broadcast are checked too.
+    params = jax.tree_util.tree_map(lambda p: p + 0.1, params)
+    np.testing.assert_allclose(ours_module.apply(params, x), flax_module.apply(params, x), rtol=1e-5, atol=1e-5)
+    loss = lambda module: (lambda p, x: jnp.sum(w * jnp.tanh(module.apply(p, x))))
+    ours = jax.grad(loss(ours_module), argnums=(0, 1))(params, x)
+    theirs = jax.grad(loss(flax_module), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)

@@ -113,6 +113,39 @@ def _shifted_sum_bwd(kh: int, kw: int, _, dy: jax.Array):
 _shifted_sum.defvjp(_shifted_sum_fwd, _shifted_sum_bwd)
 
 
+def patch_conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The 'SAME' (zero padded) cross-correlation of ``conv2d`` as one matrix product:
+    y[b, r, c] = patches[b, r, c] @ kernel.reshape(kh kw C, F), with patches[b, r, c] the
+    kh x kw window of x around (r, c) flattened in (i, j, channel) order. For the planners'
+    input layers (few input channels, 15x15 maps) XLA on CPU runs the forward plus backward
+    pass of this about 5 times faster than ``lax.conv_general_dilated`` (measured: CALVIN's
+    availability net, 3x3 conv 3 -> 64 then 1x1 conv 64 -> 10, batch 32: 4.1 ms against 20 ms),
+    whose weight gradient is slow at these sizes."""
+    kh, kw, C, F = kernel.shape
+    _, H, W, _ = x.shape
+    if kh * kw == 1:
+        return x @ kernel.reshape(C, F)
+    xp = jnp.pad(x, ((0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)))
+    patches = jnp.concatenate([xp[:, i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)], axis=-1)
+    return patches @ kernel.reshape(kh * kw * C, F)
+
+
+class Conv(nn.Module):
+    """``flax.linen.Conv(features, kernel_size, padding="SAME")`` with the same parameters
+    (names ``kernel`` (kh, kw, C, F) and ``bias`` (F,), the same initialisers, so the same
+    values from the same key), computed by ``patch_conv2d``."""
+
+    features: int
+    kernel_size: tuple[int, int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kh, kw = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return patch_conv2d(x, kernel) + bias
+
+
 def conv2d_batch_last(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """The zero-padded cross-correlation of ``conv2d`` in the batch-last layout:
     x (C, H, W, B), kernel (kh, kw, C, F) -> (F, H, W, B)."""
@@ -190,8 +223,8 @@ class CALVIN(nn.Module):
     ) -> Plan:
         A, O = self.num_actions, self.num_orientations
         B, H, W, _ = maps.shape
-        h = nn.relu(nn.Conv(self.hidden, (3, 3), padding="SAME", name="availability_hidden")(maps))
-        out = nn.Conv((A + 1) * O, (1, 1), name="availability_logits")(h)  # (B, H, W, (A+1)*O)
+        h = nn.relu(Conv(self.hidden, (3, 3), name="availability_hidden")(maps))
+        out = Conv((A + 1) * O, (1, 1), name="availability_logits")(h)  # (B, H, W, (A+1)*O)
         # The value iteration runs batch-last, (A, O, H, W, B): the kernel's fast layout.
         out = out.reshape(B, H, W, A + 1, O).transpose(3, 4, 1, 2, 0)  # (A+1, O, H, W, B)
         avail_logits = out[:A]
@@ -245,8 +278,8 @@ class VIN(nn.Module):
     ) -> Plan:
         A, O, L = self.num_actions, self.num_orientations, self.q_channels
         B, H, W, _ = maps.shape
-        h = nn.Conv(self.hidden, (3, 3), padding="SAME", name="reward_hidden")(maps)
-        reward = nn.Conv(1, (1, 1), name="reward")(h)  # (B, H, W, 1)
+        h = Conv(self.hidden, (3, 3), name="reward_hidden")(maps)
+        reward = Conv(1, (1, 1), name="reward")(h)  # (B, H, W, 1)
         init = nn.initializers.lecun_normal()
         w_r = self.param("q_reward_kernel", init, (3, 3, 1, L * O))
         w_v = self.param("q_value_kernel", init, (3, 3, O, L * O))
@@ -305,9 +338,9 @@ class GPPN(nn.Module):
         del v0, warm
         A, O, D, F = self.num_actions, self.num_orientations, self.hidden, self.kernel_size
         B, H, W, _ = maps.shape
-        x = nn.Conv(D, (3, 3), padding="SAME", name="embed")(maps)
-        h = nn.Conv(D, (3, 3), padding="SAME", name="h0")(x).reshape(B * H * W, D)
-        c = nn.Conv(D, (3, 3), padding="SAME", name="c0")(x).reshape(B * H * W, D)
+        x = Conv(D, (3, 3), name="embed")(maps)
+        h = Conv(D, (3, 3), name="h0")(x).reshape(B * H * W, D)
+        c = Conv(D, (3, 3), name="c0")(x).reshape(B * H * W, D)
         lecun = nn.initializers.lecun_normal()
         w_in = self.param("input_kernel", lecun, (F, F, D, 1))
         b_in = self.param("input_bias", nn.initializers.zeros, (1,))
@@ -327,7 +360,7 @@ class GPPN(nn.Module):
 
         K = self.iterations if iterations is None else iterations
         (h, c), _ = jax.lax.scan(lstm_step, (h, c), None, length=max(K - 1, 0))
-        scores = nn.Conv(A * O, (1, 1), name="policy")(h.reshape(B, H, W, D))
+        scores = Conv(A * O, (1, 1), name="policy")(h.reshape(B, H, W, D))
         scores = scores.reshape(B, H, W, A, O).transpose(0, 3, 4, 1, 2)  # (B, A, O, H, W)
         zeros = jnp.zeros((B, O, H, W), scores.dtype)
         if O == 1:
