@@ -370,14 +370,15 @@ def _native_and_xla(monkeypatch, build):
     return out["1"], out["0"]
 
 
-def test_native_reverse_is_built_and_used_on_cpu():
+@pytest.mark.parametrize("A,terminal", [(5, 4), (40, None)])  # CALVIN-like; VIN's 40 q channels
+def test_native_reverse_is_built_and_used_on_cpu(A, terminal):
     """``make install`` builds the library; the compiled CALVIN 2D gradient calls it."""
     from jaxplan.kernels import _native
 
     assert _native.enabled(), "build it: python -m jaxplan.kernels.native"
-    motion, available, reward = problem(13, A=5)
+    motion, available, reward = problem(13, A=A)
     weights = jnp.ones(reward.shape, jnp.float32)
-    grad = jax.jit(jax.grad(lambda m: loss_of(grid_value_iteration(m, available, reward, GAMMA, 5, terminal_action=4), weights)))
+    grad = jax.jit(jax.grad(lambda m: loss_of(grid_value_iteration(m, available, reward, GAMMA, 5, terminal_action=terminal), weights)))
     assert _native.TARGET in grad.lower(motion).as_text()
 
 
@@ -402,6 +403,7 @@ def test_gpu_lowering_keeps_the_xla_reverse_pass():
         (40, 9, 5, False, 8),  # 5x5 kernels
         (21, 9, 3, True, 8),  # a kernel per sample (vmap over the motion)
         (17, 17, 3, False, None),  # more actions than the permute serves, no terminal
+        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN)
     ],
 )
 def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion, terminal):

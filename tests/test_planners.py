@@ -537,3 +537,44 @@ def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_
     theirs = jax.grad(loss(flax_module), argnums=(0, 1))(params, x)
     for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("embodied,q_channels,iterations", [(False, 40, 12), (True, 4, 6), (False, 9, 0)])
+def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, iterations):
+    """VIN runs its backup through jaxplan.kernels (the l_q channels as actions); a plain
+    VIN written here with lax convolutions and jnp.max (Tamar et al.'s form) gives the same
+    action scores and the same parameter gradients. The value kernel is scaled down so the
+    iteration contracts (at lecun init it grows without bound, and float32 rounding then
+    decides argmax ties)."""
+    from jaxplan.planners.models import make_model
+
+    O = 8 if embodied else 1
+    model = make_model("vin", embodied, iterations, hidden=8, vin_q_channels=q_channels)
+    maps = jax.random.uniform(jax.random.key(1), (3, 9, 10, 3))
+    params = model.init(jax.random.key(0), maps)
+    params = {"params": {**params["params"], "q_value_kernel": params["params"]["q_value_kernel"] * 0.15}}
+    conv = lambda x, k: jax.lax.conv_general_dilated(x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def plain_scores(params):
+        p = params["params"]
+        h = conv(maps, p["reward_hidden"]["kernel"]) + p["reward_hidden"]["bias"]
+        r = conv(h, p["reward"]["kernel"]) + p["reward"]["bias"]
+        q_reward = conv(r, p["q_reward_kernel"])  # (B, H, W, O * L), channel o * L + l
+        by_orientation = lambda q: q.reshape(q.shape[:3] + (O, q_channels))
+        q = q_reward
+        for _ in range(iterations):
+            v = by_orientation(q).max(-1)  # (B, H, W, O)
+            q = q_reward + 0.99 * conv(v, p["q_value_kernel"])
+        scores = by_orientation(q) @ p["policy"]["kernel"] + p["policy"]["bias"]  # (B, H, W, O, A)
+        scores = scores.transpose(0, 4, 3, 1, 2)
+        return scores if embodied else scores[:, :, 0]
+
+    ours = model.apply(params, maps).scores
+    np.testing.assert_allclose(ours, plain_scores(params), rtol=1e-5, atol=1e-5)
+    w = jnp.asarray(np.random.default_rng(3).normal(size=ours.shape), jnp.float32)
+    g_ours = jax.grad(lambda p: jnp.sum(w * model.apply(p, maps).scores))(params)
+    g_plain = jax.grad(lambda p: jnp.sum(w * plain_scores(p)))(params)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g_ours), jax.tree_util.tree_leaves(g_plain)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+        unused = iterations == 0 and "q_value_kernel" in jax.tree_util.keystr(path)  # no backup: no gradient
+        assert (np.abs(b).max() > 0) != unused

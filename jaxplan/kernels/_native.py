@@ -66,7 +66,7 @@ def _load() -> bool:
     return True
 
 
-MAX_ACTIONS, MAX_OFFSETS = 32, 49  # kMaxActions, kMaxOffsets in the source
+MAX_ACTIONS, MAX_OFFSETS = 64, 49  # kMaxActions, kMaxOffsets in the source
 
 
 def supports(num_actions: int, kernel: tuple[int, int]) -> bool:

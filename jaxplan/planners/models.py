@@ -286,11 +286,6 @@ class VIN(nn.Module):
         # The iterations run batch-last: V (O, H, W, B), Q (O, L, H, W, B) (fast on CPU).
         to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
         q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r))
-
-        def backup(v, _):
-            q = q_reward + self.gamma * to_q(conv2d_batch_last(v, w_v))
-            return q.max(axis=1), None
-
         default = q_reward.max(axis=1)  # (O, H, W, B)
         if v0 is not None:
             v0 = v0.reshape(B, O, H, W).transpose(1, 2, 3, 0).astype(default.dtype)
@@ -298,11 +293,18 @@ class VIN(nn.Module):
         else:
             V = default
         K = self.iterations if iterations is None else iterations
-        if K > 0:
-            V, _ = jax.lax.scan(backup, V, None, length=K - 1)
-            q = q_reward + self.gamma * to_q(conv2d_batch_last(V, w_v))
+        # The backup is CALVIN's with the l_q channels as actions, motion kernels w_v (not
+        # normalised), availability 1 and no terminal action: Q_l = R_l + gamma sum_d
+        # w_v[d, l] V(s + d), V = max_l Q_l. The shared kernel runs it (and its hand-written
+        # reverse pass); embodied, kernel [l, o, o', i, j] = w_v[i, j, o', o L + l].
+        if O == 1:
+            motion, R, V = w_v[:, :, 0, :].transpose(2, 0, 1), q_reward[0], V[0]
         else:
-            q = q_reward
+            motion = w_v.reshape(3, 3, O, O, L).transpose(4, 3, 2, 0, 1)
+            R = q_reward.transpose(1, 0, 2, 3, 4)  # (L, O, H, W, B)
+        _, q = grid_value_iteration_batched(motion, jnp.ones_like(R), R, self.gamma, iterations=K,
+                                            terminal_action=None, v0=V)
+        q = q[None] if O == 1 else q.transpose(1, 0, 2, 3, 4)  # (O, L, H, W, B)
         value = q.max(axis=1).transpose(3, 0, 1, 2)  # (B, O, H, W)
         scores = nn.Dense(A, name="policy")(q.transpose(4, 2, 3, 0, 1))  # (B, H, W, O, A)
         scores = scores.transpose(0, 4, 3, 1, 2)  # (B, A, O, H, W)

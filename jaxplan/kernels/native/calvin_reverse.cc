@@ -41,7 +41,7 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr int kLanes = 16;
-constexpr int kMaxActions = 32;
+constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 
 struct Problem {
