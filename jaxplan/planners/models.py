@@ -254,7 +254,8 @@ class VIN(nn.Module):
     Reward: Conv3x3(C -> hidden) -> Conv1x1(hidden -> 1) (no ReLU, as in the CALVIN
     repository's VIN). Q = conv_r(R) + gamma * conv_v(V) with Conv3x3 filters to l_q = 40
     channels, V = max over the l_q channels; Q_0 = conv_r(R), then K iterations; a 1x1
-    policy layer l_q -> A gives the action scores at every state.
+    policy layer l_q -> A gives the action scores at every state. The backup runs in
+    ``jaxplan.kernels.grid_value_iteration_batched`` (the l_q channels as its actions).
     Embodied: V has one channel per orientation and Q has l_q x O channels (a 3D
     convolution of kernel (O, 3, 3) over the full orientation axis is a 2D convolution with
     O input channels); V(o) = max over the l_q channels of orientation o; the policy layer
