@@ -56,28 +56,14 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
     Kernels larger than 3x3 with one output channel (GPPN's 9x9 and 5x5 input maps)
     contract the channels first, then add shifted slices (``_shifted_sum``, which has its
     own gradient): measured here (batch 32, hidden 16), GPPN's forward plus backward pass
-    took half the time or less than with ``lax.conv_general_dilated`` (9x9) or with the
-    shifted slices times matrices below (5x5). Other kernels up to 5x5 are a sum of shifted slices
-    times small matrices, which XLA on CPU runs and differentiates several times faster
-    than its generic convolution at the tiny channel counts of the planning loops
-    (measured: VIN's backward pass); larger ones use ``lax.conv_general_dilated``.
+    took half the time or less than with ``lax.conv_general_dilated`` (9x9) or with shifted
+    slices times matrices (5x5). Other kernels are ``patch_conv2d``'s one matrix product.
     """
     kh, kw, C, F = kernel.shape
     if kh * kw > 9 and F == 1:
         z = jnp.einsum("bhwc,dc->dbhw", x, kernel.reshape(kh * kw, C))
         return _shifted_sum(z, kh, kw)[..., None]
-    if kh * kw > 25:
-        return jax.lax.conv_general_dilated(
-            x, kernel, window_strides=(1, 1), padding="SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    B, H, W, _ = x.shape
-    xp = jnp.pad(x, ((0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)))
-    out = None
-    for i in range(kh):
-        for j in range(kw):
-            window = xp[:, i : i + H, j : j + W, :]
-            term = window * kernel[i, j, 0] if C == 1 else window @ kernel[i, j]
-            out = term if out is None else out + term
-    return out
+    return patch_conv2d(x, kernel)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(1, 2))
