@@ -33,3 +33,13 @@ def test_option_critic_agents_run_end_to_end(algorithm):
     assert np.all(out["episodes"] == 1280 // 4)
     assert out["curve_return"].shape == (2, 20)
     assert np.all(out["final_option_loss"] != 0.0)
+
+
+def test_dac_solves_the_corridor_of_length_3_on_most_seeds():
+    """The thesis' DAC (corridor L = 3, 8k steps): 0.90. Seeds of an option learner either
+    solve the corridor or stay near 0, so the test asks 5 of 8 seeds to solve it. These 8
+    seeds: 6 solve; with PPOC's gain-0.01 option heads on the policy MLP (DAC's form before)
+    4 did. Over 40 seeds at the suite's width of 5: 37 against 28."""
+    out = _train("dac", seeds=8)
+    solved = out["return"] >= 0.8
+    assert solved.sum() >= 5, out["return"]

@@ -151,3 +151,50 @@ def test_authors_switch_at_a_start_redraws_the_next_option():
     _, memory2, record2 = agent.act(params, {"option": jnp.int32(2), "start": jnp.bool_(False)}, obs,
                                     jax.random.key(2), config, SPEC, False)
     assert int(record2["option"]) == 2 and int(memory2["option"]) == 2 and float(record2["switch"]) < 1e-6
+
+
+# --- DAC ----------------------------------------------------------------------------------
+
+def _dac_batch(n: int = 12, options: int = 3):
+    from jaxplan.agents.dac import DAC
+
+    config = TrainConfig(algorithm="dac", n_options=options)
+    params = jax.jit(lambda k: DAC().init_params(k, 5, SPEC, config))(jax.random.key(0))
+    k = jax.random.split(jax.random.key(1), 4)
+    batch = {
+        "obs": jax.random.normal(k[0], (n, 5)), "action": jnp.arange(n) % 2,
+        "logp": jnp.full((n,), -0.7), "option_logp": jnp.full((n,), -1.1),
+        "option": jnp.zeros((n,), jnp.int32), "prev_option": jnp.zeros((n,), jnp.int32),
+        "start": jnp.arange(n) % 4 == 0, "option_probs": jnp.full((n, options), 1.0 / options),
+        "adv_high": jax.random.normal(k[1], (n,)), "adv_low": jax.random.normal(k[2], (n,)),
+        "ret_high": jax.random.normal(k[3], (n,)), "ret_low": jnp.ones((n,)),
+    }
+    return DAC(), params, batch, config
+
+
+def test_dac_high_value_loss_trains_every_option_value():
+    """The high MDP's value V_H = sum_z P_old(z) Q(s, z) is fitted too (the authors' DAC), so
+    Q of options never sampled gets a gradient; the low-level loss alone trains only Q(s, z_t)."""
+    dac, params, batch, config = _dac_batch()
+    grad_q = jax.grad(lambda p: dac.loss(p, batch, config, SPEC, 0.2)[0])(params)["q"]["w"]
+    assert np.all(np.abs(np.asarray(grad_q)).sum(0) > 0)  # every option's column
+    one_hot = {**batch, "option_probs": jax.nn.one_hot(batch["option"], 3)}
+    grad_q = jax.grad(lambda p: dac.loss(p, one_hot, config, SPEC, 0.2)[0])(params)["q"]["w"]
+    np.testing.assert_array_equal(np.asarray(grad_q)[:, 1:], 0.0)
+
+
+def test_dac_option_heads_have_their_own_network_and_entropy_bonus():
+    """pi_Omega and the terminations read a third MLP ("trans"), not the policy MLP; the
+    loss falls by option_ent_coef * H(P(. | s, z_prev)) exactly."""
+    from jaxplan.agents.dac import dac_forward
+
+    dac, params, batch, config = _dac_batch()
+    moved = {**params, "pi": jax.tree.map(lambda x: x + 0.5, params["pi"])}
+    a, b = dac_forward(params, batch["obs"], SPEC, 3), dac_forward(moved, batch["obs"], SPEC, 3)
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])
+    assert not np.allclose(a[0], b[0])
+    base, info = dac.loss(params, batch, config.replace(option_ent_coef=0.0), SPEC, 0.2)
+    with_bonus, _ = dac.loss(params, batch, config.replace(option_ent_coef=0.3), SPEC, 0.2)
+    assert float(info["option_entropy"]) > 0
+    np.testing.assert_allclose(float(base - with_bonus), 0.3 * float(info["option_entropy"]), rtol=1e-5)

@@ -72,7 +72,7 @@ class TrainConfig:
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
-    option_ent_coef: float = 0.01  # PPOC: entropy bonus of the policy over options
+    option_ent_coef: float = 0.01  # PPOC, DAC: entropy bonus of the option choice
     termination_reg: float = 0.01  # PPOC: margin added to the termination advantage
 
     @property

@@ -87,8 +87,13 @@ class OptionCriticAgent(Algorithm):
     def initial_memory(self, config, spec):
         return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
 
+    def forward(self, params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
+        """The heads on ``obs``, as ``option_critic_forward`` returns them (DAC moves the option
+        heads onto a network of their own)."""
+        return option_critic_forward(params, obs, spec, n_options)
+
     def _choose(self, params, memory, obs, key, config, spec, greedy):
-        dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
+        dist, option_logits, termination, q = self.forward(params, obs, spec, config.n_options)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
         k_option, k_action = jax.random.split(key)
         if greedy:
@@ -110,7 +115,7 @@ class OptionCriticAgent(Algorithm):
 
     def value(self, params, memory, obs, config, spec):
         """E_{z ~ P(.|s, z_prev)} Q(s, z): the value before the option is drawn."""
-        _, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
+        _, option_logits, termination, q = self.forward(params, obs, spec, config.n_options)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
         return jnp.sum(probs * q)
 
