@@ -1,4 +1,4 @@
-"""Observation normalisation whose running mean / variance is part of the environment state.
+"""Observation and reward normalisation whose running statistics are part of the environment state.
 
 Running moments (Chan, Golub and LeVeque's parallel update of Welford's algorithm, the
 update of Gymnasium's ``RunningMeanStd`` and SB3's ``VecNormalize``): with ``n`` observations
@@ -178,11 +178,62 @@ class NormalizeObservation(Wrapper):
         return f"NormalizeObservation({self.env!r}, axis_name={self.axis_name!r}, update={self.update})"
 
 
+@struct.dataclass
+class NormalizeRewardState:
+    env_state: Any
+    returns: jax.Array  # the running discounted return R_t of the current episode
+    stats: RunningMeanStd  # running moments of R_t (shape ())
+
+
+class NormalizeReward(Wrapper):
+    """Scale rewards as SB3's ``VecNormalize(norm_reward=True)`` does (rl-zoo's ``normalize: true``).
+
+    With R_t = gamma R_{t-1} + r_t the running discounted return (R reset to 0 after an episode
+    end) and var its running variance (the moments above, pooled over ``axis_name``), the
+    reward returned is clip(r_t / sqrt(var + 1e-8), -clip, clip), var including R_t. The
+    returns are not centred. Put it outside ``EpisodeStatistics`` so episode returns stay raw,
+    as SB3's Monitor sits inside VecNormalize. Observations pass through unchanged.
+    """
+
+    def __init__(self, env: Environment, gamma: float | jax.Array, axis_name: str | None = None,
+                 clip: float = 10.0) -> None:
+        super().__init__(env)
+        self.gamma = gamma
+        self.axis_name = axis_name
+        self.clip = clip
+
+    def reset(self, key: jax.Array, params: Any) -> tuple[Any, NormalizeRewardState]:
+        obs, env_state = self.env.reset(key, params)
+        return obs, NormalizeRewardState(env_state, jnp.zeros((), jnp.float32), RunningMeanStd.create(()))
+
+    def step(self, key: jax.Array, state: NormalizeRewardState, action: jax.Array, params: Any) -> StepResult:
+        obs, env_state, reward, terminated, truncated, info = self.env.step(key, state.env_state, action, params)
+        reward = jnp.asarray(reward, jnp.float32)
+        returns = state.returns * self.gamma + reward
+        stats = update_over_axis(state.stats, returns, self.axis_name)
+        scaled = jnp.clip(reward / jnp.sqrt(stats.var + VARIANCE_EPSILON), -self.clip, self.clip)
+        returns = jnp.where(jnp.logical_or(terminated, truncated), 0.0, returns)
+        return obs, NormalizeRewardState(env_state, returns, stats), scaled, terminated, truncated, info
+
+    def render(self, state: NormalizeRewardState, params: Any) -> np.ndarray:
+        return self.env.render(state.env_state, params)
+
+
+def find_state(state: Any, kind: type) -> Any:
+    """The first state of type ``kind`` down a wrapper stack's ``env_state`` chain (None if none)."""
+    while state is not None and not isinstance(state, kind):
+        state = getattr(state, "env_state", None)
+    return state
+
+
 __all__ = [
     "NormalizeObservation",
+    "NormalizeReward",
+    "NormalizeRewardState",
     "NormalizeState",
     "RunningMeanStd",
     "combine_moments",
+    "find_state",
     "normalize",
     "stats_of",
     "update",

@@ -138,6 +138,9 @@ def test_mujoco_settings_are_rl_zoo_defaults_with_normalisation():
     assert (c.env, c.total_steps, c.n_envs, c.n_steps, c.batch_size, c.n_epochs) == ("Hopper-v5", 1_000_000, 1, 2048, 64, 10)
     assert (c.gamma, c.gae_lambda, c.learning_rate, c.clip_range, c.ent_coef) == (0.99, 0.95, 3e-4, 0.2, 0.0)
     assert c.normalize_obs and not setting_config("ppo", "cartpole").normalize_obs
+    # PPO-LSTM's tuned CartPole entry (sb3-contrib, the authors' ppo_lstm.yml) has normalize: true
+    lstm = setting_config("ppo-lstm", "cartpole")
+    assert lstm.normalize_obs and lstm.normalize_reward and not setting_config("soap", "cartpole").normalize_reward
     for algorithm in ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac"):  # every agent has a valid config
         assert setting_config(algorithm, "reacher").validate().rollout_size == 2048
     env, params = registry.make(c.env)

@@ -319,3 +319,44 @@ def test_shared_env_check_on_wrapped_envs() -> None:
     env = wrap(BankEnv())
     report = check_env(env, env.default_params, num_steps=12, batch=2)
     assert report.episodes_ended > 0
+
+
+# ----------------------------------------------------------------------------- reward scaling
+
+def test_normalize_reward_is_vecnormalize_reward_scaling():
+    """NormalizeReward against a NumPy transcription of SB3 VecNormalize's reward path over a
+    vmapped batch (pooled): R = gamma R + r; moments of R updated with the batch; reward
+    r / sqrt(var + 1e-8), clipped; R zeroed at episode ends. EpisodeStatistics inside it
+    keeps the raw episode returns."""
+    from envs.cartpole import CartPole
+    from envs.normalize import INITIAL_COUNT, NormalizeReward
+
+    batch, steps, gamma = 4, 15, 0.9
+    env = NormalizeReward(EpisodeStatistics(AutoReset(CartPole(max_steps=5))), gamma, axis_name="envs")
+    params = CartPole(max_steps=5).default_params
+
+    def program(key):
+        _, state = jax.vmap(env.reset, in_axes=(0, None), axis_name="envs")(jax.random.split(key, batch), params)
+
+        def one(state, k):
+            ka, ks = jax.random.split(k)
+            actions = jax.random.randint(ka, (batch,), 0, 2)
+            _, state, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, None), axis_name="envs")(
+                jax.random.split(ks, batch), state, actions, params)
+            return state, (reward, term | trunc, info["returned_episode"], info["episode_return"], info["episode_length"])
+
+        return jax.lax.scan(one, state, jax.random.split(key, steps))[1]
+
+    scaled, done, finished, ep_return, ep_length = map(np.asarray, jax.jit(program)(jax.random.key(0)))
+    assert done.any()
+    # CartPole pays 1 a step: raw episode returns equal episode lengths
+    np.testing.assert_array_equal(ep_return[finished], ep_length[finished].astype(np.float32))
+    returns, mean, var, count = np.zeros(batch), 0.0, 1.0, INITIAL_COUNT
+    for t in range(steps):
+        returns = returns * gamma + 1.0
+        b_mean, b_var, n = returns.mean(), returns.var(), batch
+        delta, total = b_mean - mean, count + n
+        mean, var = mean + delta * n / total, (var * count + b_var * n + delta**2 * count * n / total) / total
+        count = total
+        np.testing.assert_allclose(scaled[t], np.clip(1.0 / np.sqrt(var + 1e-8), -10, 10), rtol=1e-5)
+        returns[done[t]] = 0.0

@@ -59,6 +59,7 @@ class TrainConfig:
     anneal_lr: bool = _static(False)  # lr * progress_remaining (rl-zoo "lin_")
     anneal_clip: bool = _static(False)
     normalize_obs: bool = _static(False)  # running mean/std of observations (envs.normalize), pooled over envs
+    normalize_reward: bool = _static(False)  # rewards / running std of the discounted return (SB3 VecNormalize)
     adam_eps: float = _static(1e-5)
     return_window: int = _static(100)  # "return" = mean of the last 100 training episodes
     curve_points: int = _static(100)  # learning-curve points kept (downsampled updates)
@@ -109,7 +110,9 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     corridor-L: 1 env, n_steps 64, batch 256, 10 epochs, gamma 0.99, lambda 1, ent 0,
     clip 0.2, lr 3e-4, 8k / 40k / 100k steps for L = 3 / 10 / 20.
     cartpole: rl-zoo's tuned CartPole-v1: 8 envs, 1e5 steps, n_steps 32, batch 256,
-    lambda 0.8, gamma 0.98, 20 epochs, lr 1e-3 and clip 0.2 both decayed linearly.
+    lambda 0.8, gamma 0.98, 20 epochs, lr 1e-3 and clip 0.2 both decayed linearly; PPO-LSTM
+    with sb3-contrib's tuned entry (the authors' ``ppo_lstm.yml``): the same plus
+    ``normalize: true``, i.e. VecNormalize's observation normalisation and reward scaling.
     MuJoCo tasks (ant, halfcheetah, hopper, humanoid, reacher, swimmer, walker2d): rl-zoo's
     PPO defaults with observation normalisation ("normalize: true"; options.md): 1 env,
     n_steps 2048, batch 64 (PPO-LSTM: the whole 2048-step sequence), 10 epochs, gamma 0.99,
@@ -132,6 +135,7 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
             env="CartPole-v1", env_kwargs=(), total_steps=100_000, n_envs=8, n_steps=32,
             batch_size=256, n_epochs=20, gamma=0.98, gae_lambda=0.8, ent_coef=0.0,
             learning_rate=1e-3, clip_range=0.2, anneal_lr=True, anneal_clip=True,
+            normalize_obs=algorithm == "ppo-lstm", normalize_reward=algorithm == "ppo-lstm",
         )
     elif setting in MUJOCO_TASKS:
         # PPO-LSTM replays whole stored sequences: with one env that is the whole 2048-step

@@ -25,8 +25,8 @@ import optax
 from flax import struct
 
 from envs import registry
-from envs.normalize import NormalizeObservation, stats_of
-from envs.wrappers import AutoReset, EpisodeStatistics, tree_select, wrap
+from envs.normalize import NormalizeObservation, NormalizeReward, NormalizeState, find_state, stats_of
+from envs.wrappers import AutoReset, EpisodeStatistics, tree_select
 from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.networks import ActionSpec, Params, flatten_obs
 
@@ -186,17 +186,24 @@ def make_env(config: TrainConfig) -> tuple[Any, Any]:
 def training_env(base_env: Any, config: TrainConfig) -> Any:
     """The training stack: ``EpisodeStatistics(AutoReset(env))``, with observation
     normalisation (running moments pooled over the ``ENV_AXIS`` batch, as one SB3
-    ``VecNormalize`` over the run's envs) between the two when ``config.normalize_obs``."""
-    if not config.normalize_obs:
-        return wrap(base_env)
-    return EpisodeStatistics(NormalizeObservation(AutoReset(base_env), axis_name=ENV_AXIS))
+    ``VecNormalize`` over the run's envs) between the two when ``config.normalize_obs``, and
+    reward scaling by the running std of the discounted return (``envs.normalize.NormalizeReward``,
+    gamma = ``config.gamma``, pooled the same way) outside them when ``config.normalize_reward``,
+    so the episode statistics stay raw."""
+    env = AutoReset(base_env)
+    if config.normalize_obs:
+        env = NormalizeObservation(env, axis_name=ENV_AXIS)
+    env = EpisodeStatistics(env)
+    if config.normalize_reward:
+        env = NormalizeReward(env, config.gamma, axis_name=ENV_AXIS)
+    return env
 
 
 def observation_stats(env_state: Any, config: TrainConfig) -> Any:
-    """The normalisation statistics in a batched training-env state (None without)."""
+    """The observation statistics in a batched training-env state (None without)."""
     if not config.normalize_obs:
         return None
-    return stats_of(env_state.env_state)
+    return stats_of(find_state(env_state, NormalizeState))
 
 
 def _batched(tree: PyTree, n: int) -> PyTree:
