@@ -18,7 +18,8 @@ DAC (their repository's ``dac`` package) builds and trains it:
   - option_ent_coef H(P(. | s, z_{t-1})) - ent_coef H(pi(. | s, z_t)).
 
 On the corridor at L = 3 (8k steps, 40 seeds) the gain-0.01 option heads of PPOC's
-``option_critic_init`` scored 0.71; this form scores 0.88 (thesis 0.90).
+``option_critic_init`` on the policy MLP scored 0.71; this form scores 0.91 (thesis 0.90),
+and 0.41 / 0.27 at L = 10 / 20 (thesis 0.60 / 0.34; results/soap-corridor/seed_spread_dac_*).
 """
 
 from __future__ import annotations
