@@ -186,11 +186,9 @@ def test_dac_high_value_loss_trains_every_option_value():
 def test_dac_option_heads_have_their_own_network_and_entropy_bonus():
     """pi_Omega and the terminations read a third MLP ("trans"), not the policy MLP; the
     loss falls by option_ent_coef * H(P(. | s, z_prev)) exactly."""
-    from jaxplan.agents.dac import dac_forward
-
     dac, params, batch, config = _dac_batch()
     moved = {**params, "pi": jax.tree.map(lambda x: x + 0.5, params["pi"])}
-    a, b = dac_forward(params, batch["obs"], SPEC, 3), dac_forward(moved, batch["obs"], SPEC, 3)
+    a, b = option_critic_forward(params, batch["obs"], SPEC, 3), option_critic_forward(moved, batch["obs"], SPEC, 3)
     np.testing.assert_array_equal(a[1], b[1])
     np.testing.assert_array_equal(a[2], b[2])
     assert not np.allclose(a[0], b[0])

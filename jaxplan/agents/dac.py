@@ -12,7 +12,8 @@ DAC (their repository's ``dac`` package) builds and trains it:
 
 * networks: policy and value MLPs as PPOC's, and a third MLP (2 x 64 tanh) of its own
   under the policy over options Linear(-> O) and the terminations sigmoid(Linear(-> O)),
-  both with orthogonal gain 1 (``dac_init``; the intra-option heads keep gain 0.01);
+  both with orthogonal gain 1 (``ppoc.option_critic_init(..., option_network=True)``; the
+  intra-option heads keep gain 0.01);
 * loss = clip(low) + clip(high) (each advantage normalised per minibatch)
   + vf_coef [MSE(R_low, Q(s, z_t)) + MSE(R_high, sum_z P_old(z) Q(s, z))]
   - option_ent_coef H(P(. | s, z_{t-1})) - ent_coef H(pi(. | s, z_t)).
@@ -29,45 +30,14 @@ import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
 from jaxplan.agents.core import Transition, gae, normalize, ppo_clip_objective
-from jaxplan.agents.networks import ActionSpec, Params
-from jaxplan.agents.ppoc import OptionCriticAgent, _pick, option_choice_probs
-
-
-def dac_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
-    """Policy, value and option MLPs (``config.hidden``, tanh); intra-option heads
-    Linear(-> O A) gain 0.01 on the policy MLP, Q(s, .) Linear(-> O) gain 1 on the value MLP,
-    pi_Omega Linear(-> O) and terminations Linear(-> O) gain 1 on the option MLP."""
-    O, width = config.n_options, config.hidden[-1]
-    ks = jax.random.split(key, 7)
-    return {
-        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
-        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
-        "trans": nn.mlp_init(ks[2], obs_dim, config.hidden),
-        "head": nn.head_init(ks[3], width, spec, O, gain=0.01),
-        "option": nn.dense_init(ks[4], width, O, gain=1.0),
-        "termination": nn.dense_init(ks[5], width, O, gain=1.0),
-        "q": nn.dense_init(ks[6], width, O, gain=1.0),
-    }
-
-
-def dac_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
-    """(action dists (..., O, n), option logits (..., O), termination probs (..., O), Q (..., O))."""
-    dist = nn.head_apply(params["head"], nn.mlp(params["pi"], obs), spec, n_options)
-    latent = nn.mlp(params["trans"], obs)
-    option_logits = nn.dense(params["option"], latent)
-    termination = jax.nn.sigmoid(nn.dense(params["termination"], latent))
-    q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
-    return dist, option_logits, termination, q
+from jaxplan.agents.ppoc import OptionCriticAgent, _pick, option_choice_probs, option_critic_forward, option_critic_init
 
 
 class DAC(OptionCriticAgent):
     name = "dac"
 
     def init_params(self, key, obs_dim, spec, config):
-        return dac_init(key, obs_dim, spec, config)
-
-    def forward(self, params, obs, spec, n_options):
-        return dac_forward(params, obs, spec, n_options)
+        return option_critic_init(key, obs_dim, spec, config, option_network=True, option_gain=1.0)
 
     def act(self, params, memory, obs, key, config, spec, greedy):
         action, memory_next, record, probs, q = self._choose(params, memory, obs, key, config, spec, greedy)
@@ -89,7 +59,7 @@ class DAC(OptionCriticAgent):
                 "ret_high": ret[..., 0], "ret_low": ret[..., 1]}
 
     def loss(self, params, batch, config, spec, clip):
-        dist, option_logits, termination, q = dac_forward(params, batch["obs"], spec, config.n_options)
+        dist, option_logits, termination, q = option_critic_forward(params, batch["obs"], spec, config.n_options)
         option = batch["option"]
         logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
         low_loss = -ppo_clip_objective(jnp.exp(logp - batch["logp"]), normalize(batch["adv_low"]), clip).mean()

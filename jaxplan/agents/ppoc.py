@@ -28,25 +28,37 @@ from jaxplan.agents.networks import ActionSpec, Params
 from jaxplan.agents.soap import option_gae
 
 
-def option_critic_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
+def option_critic_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config,
+                       option_network: bool = False, option_gain: float = 0.01) -> Params:
+    """Policy and value MLPs (``config.hidden``, tanh); intra-option heads Linear(-> O A) (gain
+    0.01) and, unless ``option_network``, pi_Omega Linear(-> O) and terminations Linear(-> O)
+    (gain ``option_gain``) on the policy MLP; Q(s, .) Linear(-> O) (gain 1) on the value MLP.
+    ``option_network``: pi_Omega and the terminations sit on a third MLP ("trans") of their
+    own instead (DAC, as the thesis authors build it)."""
     O, width = config.n_options, config.hidden[-1]
-    ks = jax.random.split(key, 6)
+    k_pi, k_vf, *ks = jax.random.split(key, 7 if option_network else 6)
+    params = {"pi": nn.mlp_init(k_pi, obs_dim, config.hidden), "vf": nn.mlp_init(k_vf, obs_dim, config.hidden)}
+    if option_network:
+        k_trans, *ks = ks
+        params["trans"] = nn.mlp_init(k_trans, obs_dim, config.hidden)
+    k_head, k_option, k_termination, k_q = ks
     return {
-        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
-        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
-        "head": nn.head_init(ks[2], width, spec, O, gain=0.01),
-        "option": nn.dense_init(ks[3], width, O, gain=0.01),
-        "termination": nn.dense_init(ks[4], width, O, gain=0.01),
-        "q": nn.dense_init(ks[5], width, O, gain=1.0),
+        **params,
+        "head": nn.head_init(k_head, width, spec, O, gain=0.01),
+        "option": nn.dense_init(k_option, width, O, gain=option_gain),
+        "termination": nn.dense_init(k_termination, width, O, gain=option_gain),
+        "q": nn.dense_init(k_q, width, O, gain=1.0),
     }
 
 
 def option_critic_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
-    """(action dists (..., O, n), option logits (..., O), termination probs (..., O), Q (..., O))."""
+    """(action dists (..., O, n), option logits (..., O), termination probs (..., O), Q (..., O)).
+    The option heads read the "trans" MLP where the parameters have one, else the policy MLP."""
     latent = nn.mlp(params["pi"], obs)
     dist = nn.head_apply(params["head"], latent, spec, n_options)
-    option_logits = nn.dense(params["option"], latent)
-    termination = jax.nn.sigmoid(nn.dense(params["termination"], latent))
+    option_latent = nn.mlp(params["trans"], obs) if "trans" in params else latent
+    option_logits = nn.dense(params["option"], option_latent)
+    termination = jax.nn.sigmoid(nn.dense(params["termination"], option_latent))
     q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
     return dist, option_logits, termination, q
 
@@ -87,13 +99,8 @@ class OptionCriticAgent(Algorithm):
     def initial_memory(self, config, spec):
         return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
 
-    def forward(self, params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
-        """The heads on ``obs``, as ``option_critic_forward`` returns them (DAC moves the option
-        heads onto a network of their own)."""
-        return option_critic_forward(params, obs, spec, n_options)
-
     def _choose(self, params, memory, obs, key, config, spec, greedy):
-        dist, option_logits, termination, q = self.forward(params, obs, spec, config.n_options)
+        dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
         k_option, k_action = jax.random.split(key)
         if greedy:
@@ -115,7 +122,7 @@ class OptionCriticAgent(Algorithm):
 
     def value(self, params, memory, obs, config, spec):
         """E_{z ~ P(.|s, z_prev)} Q(s, z): the value before the option is drawn."""
-        _, option_logits, termination, q = self.forward(params, obs, spec, config.n_options)
+        _, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
         return jnp.sum(probs * q)
 
