@@ -34,7 +34,7 @@ environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.v
   only (the first half of ``_look``; ``look - visibility`` is the seen-map update);
 - ``move``: ``NavigationEnv._is_legal`` for the drawn action's move;
 - ``loop_check``: the loop-detection bookkeeping of ``step`` for the profiled loop rule:
-  "repeat", the path write and ``envs.navigation.repeats_cycle`` at a random path length;
+  "repeat", ``envs.navigation.repeat_step`` at a random path length;
   "revisit", ``_pose_index``, ``_pose_bits``, the revisit bit test and the or into the
   visited words;
 - ``observation_po``: ``NavigationEnv.get_obs`` (unpacking the seen rows into the
@@ -80,7 +80,7 @@ import jax.numpy as jnp
 
 from benchmarks.env_speed import make_rollout
 from envs import grid
-from envs.navigation import draw_index, repeats_cycle
+from envs.navigation import draw_index, repeat_step
 from envs.registry import make
 from envs.visibility import window_visibility_rows
 from envs.wrappers import wrap
@@ -173,7 +173,10 @@ def build_pieces(batch: int, steps: int, loop_rule: str = "repeat") -> dict[str,
     # --- isolated pieces: (init, per-env piece) -----------------------------------------
     def digest(state):
         # Depends on every state field: XLA drops loop-carried values no output needs.
-        loop_state = state.visited.sum() if state.visited is not None else state.path.sum().astype(jnp.uint32)
+        if state.visited is not None:
+            loop_state = state.visited.sum()
+        else:
+            loop_state = sum(x.astype(jnp.uint32).sum() for x in jax.tree.leaves(state.repeat))
         words = (state.seen.sum() ^ loop_state).astype(jnp.int32)
         return words + state.pose.sum() + state.time + state.level
 
@@ -213,8 +216,8 @@ def build_pieces(batch: int, steps: int, loop_rule: str = "repeat") -> dict[str,
         pose, _ = _rand_pos(key, H, W)
         index = env_po._pose_index(pose, H, W)
         n = 1 + (index + action) % params_po.max_steps  # a path length that varies per step
-        path = state.path.at[n].set(index.astype(jnp.int16))
-        return state.replace(path=path), repeats_cycle(path, n).astype(jnp.int32)
+        repeat, loop = repeat_step(state.repeat, index, n)
+        return state.replace(repeat=repeat), loop.astype(jnp.int32)
 
     def loop_piece(state, key, action):
         if loop_rule == "repeat":

@@ -29,7 +29,8 @@ Loop (``loop_rule``, planners.md "a loop (the same pose sequence repeating)"):
   agent has gone round the same cycle twice (an oscillation of period q < 5 is caught once
   it has run 2 r steps, r the first multiple of q >= 5). A planner that warm-starts its
   value map can leave a pose it revisits, so a single revisit does not end the episode.
-  State: the path as pose indices o*H*W + r*W + c, (max_steps + 1,) int16.
+  State: ``RepeatState``, the last (max_steps + 1) // 2 + 1 pose indices o*H*W + r*W + c
+  and a run counter per distance, updated elementwise each step (``repeat_step``).
 - ``"revisit"`` (cheaper, stricter): the agent arrives at a pose it has occupied before
   without any new cell having been seen since that visit (the observation is then the one
   at that visit). Fully observable: any revisit. State: one bit per pose, the poses visited
@@ -120,24 +121,82 @@ def _bit(word: jax.Array, index: jax.Array) -> jax.Array:
     return (jnp.right_shift(word, jnp.asarray(index).astype(jnp.uint32)) & jnp.uint32(1)) != 0
 
 
-def repeats_cycle(path: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) -> jax.Array:
-    """The "repeat" loop rule on the path p_0..p_n (``path[:n + 1]``; later entries ignored):
-    with r >= offset the smallest distance such that p_{n-r} = p_n, true iff n + 1 > 2 offset,
-    such an r exists, 2 r <= n + 1, and p_{n-j} = p_{n-r-j} for j < r. Vectorised over the
-    buffer (two compares and one shifted slice of its length), no loop."""
-    L = path.shape[0]
-    positions = jnp.arange(L)
-    current = path[n]
-    earlier = (path == current) & (positions <= n - offset)
-    last = jnp.max(jnp.where(earlier, positions, -1))
-    r = n - last
-    # shifted[q] = path[q - r]: one contiguous slice (a block copy under vmap, where an
-    # element-wise gather would cost a scalar load per entry)
-    padded = jnp.concatenate([jnp.zeros_like(path), path])
-    shifted = jax.lax.dynamic_slice(padded, (L - jnp.clip(r, 0, L),), (L,))
-    window = (positions > n - r) & (positions <= n)
-    same = jnp.all((path == shifted) | ~window)
-    return (n + 1 > 2 * offset) & (last >= 0) & (2 * r <= n + 1) & same
+def repeat_sizes(max_steps: int, poses: int) -> tuple[int, Any, Any, Any]:
+    """Buffer length M + 1 and dtypes (poses, runs, times) of the "repeat" rule's state.
+
+    A loop needs 2 r <= n + 1 <= max_steps + 1, so only distances r <= M = (max_steps + 1) // 2
+    matter (M >= REPEAT_OFFSET so that p_{n - offset} is always in the buffer). Poses are
+    stored as uint8 when they fit (sentinel ``poses``: no pose yet), else int16; run counters
+    saturate at M; times are uint8 / int16 with the dtype's maximum meaning "never"."""
+    M = max((max_steps + 1) // 2, REPEAT_OFFSET)
+    pose_dtype = jnp.uint8 if poses < 255 else jnp.int16
+    run_dtype = jnp.uint8 if M < 255 else jnp.int16
+    time_dtype = jnp.uint8 if max_steps < 255 else jnp.int16
+    return M, pose_dtype, run_dtype, time_dtype
+
+
+@struct.dataclass
+class RepeatState:
+    """The "repeat" loop rule's state after the path p_0..p_n (``repeat_start``, ``repeat_step``).
+
+    recent: (M + 1,) p_{n-j} at j (``poses`` before the path's start), newest first;
+    runs: (M + 1,) runs[r] = min(M, number of consecutive j >= 0 with p_{n-j} = p_{n-r-j}),
+    i.e. the Z-function of the reversed path, capped; latest: (poses,) for each pose the
+    latest t <= n - offset with p_t = pose (dtype max: none), or None (``repeat_start``)."""
+
+    recent: jax.Array
+    runs: jax.Array
+    latest: Optional[jax.Array] = None
+
+
+def repeat_start(index: jax.Array, max_steps: int, poses: int, table: Optional[bool] = None) -> RepeatState:
+    """The state of the path p_0 = ``index`` (a pose index in [0, poses)).
+
+    ``table``: keep ``latest`` (one time per pose) to find r with a gather, or find r with a
+    min over ``recent``. Default: the table when poses <= 4 (M + 1), where its bytes (which
+    an auto-reset select rewrites every step) cost less than the min (the 2D 15x15 mazes;
+    the embodied mazes' 8 x 225 poses take the min)."""
+    M, pose_dtype, run_dtype, time_dtype = repeat_sizes(max_steps, poses)
+    recent = jnp.full((M + 1,), poses, pose_dtype).at[0].set(jnp.asarray(index).astype(pose_dtype))
+    never = jnp.iinfo(time_dtype).max
+    if table is None:
+        table = poses <= 4 * (M + 1)
+    latest = jnp.full((poses,), never, time_dtype) if table else None
+    return RepeatState(recent, jnp.zeros((M + 1,), run_dtype), latest)
+
+
+def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) -> tuple[RepeatState, jax.Array]:
+    """Append p_n = ``index`` to the path; also say if the "repeat" rule holds at n.
+
+    The rule (module docstring): with r >= offset the smallest distance such that
+    p_{n-r} = p_n, true iff n + 1 > 2 offset, such an r exists, 2 r <= n + 1, and
+    p_{n-j} = p_{n-r-j} for j < r. Incremental, O(M) elementwise work: r = n - latest[p_n]
+    (latest is updated with p_{n-offset}, read off ``recent``; without the table, a min over
+    ``recent``), and the last condition is runs[r] >= r, where runs is the Z-function of the
+    reversed path, which a new pose updates elementwise: runs'[r] = runs[r] + 1 if
+    p_n = p_{n-r} else 0. (A buffer of the path indexed by time, searched and shifted each
+    step, did the same with two reductions and a dynamic slice; it made the fully observable
+    env's auto-reset step about 1.5 times slower.)
+    """
+    M = state.runs.shape[0] - 1
+    n = jnp.asarray(n, jnp.int32)
+    p = jnp.asarray(index).astype(state.recent.dtype)
+    recent = jnp.concatenate([p[None], state.recent[:-1]])
+    distance = jnp.arange(M + 1)
+    match = (recent == p) & (distance >= 1)
+    runs = jnp.where(match, jnp.minimum(state.runs, M - 1) + 1, 0).astype(state.runs.dtype)
+    if state.latest is None:  # the nearest earlier p_n at distance >= offset: a min over the buffer
+        r = jnp.min(jnp.where(match & (distance >= offset), distance, M + 1))
+        found = r <= M
+        latest = None
+    else:
+        lagged = recent[offset].astype(jnp.int32)  # p_{n - offset}, or ``poses`` while n < offset
+        latest = state.latest.at[lagged].set(jnp.asarray(n - offset).astype(state.latest.dtype), mode="drop")
+        last = latest[jnp.asarray(index, jnp.int32)].astype(jnp.int32)
+        found = last != jnp.iinfo(state.latest.dtype).max
+        r = n - last
+    periodic = runs[jnp.clip(r, 0, M)].astype(jnp.int32) >= r
+    return RepeatState(recent, runs, latest), (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
 
 
 @struct.dataclass(kw_only=True)
@@ -172,15 +231,14 @@ class NavigationParams(EnvParams):
 class NavigationState:
     """level: bank index; pose: (r, c) or (o, r, c); time: steps taken; visited (loop rule
     "revisit"): uint32 words, bit o*H*W + r*W + c set for the poses visited since the view
-    last grew; path (loop rule "repeat"): (max_steps + 1,) int16, pose index o*H*W + r*W + c
-    after t steps at t (later entries stale); seen: (H + 2R,) uint32 bit-packed seen map (bit
+    last grew; repeat (loop rule "repeat"): ``RepeatState``; seen: (H + 2R,) uint32 bit-packed seen map (bit
     c + R of word r + R), None if fully observable."""
 
     level: jax.Array
     pose: jax.Array
     time: jax.Array
     visited: Optional[jax.Array] = None
-    path: Optional[jax.Array] = None
+    repeat: Optional[RepeatState] = None
     seen: Optional[jax.Array] = None
 
 
@@ -286,9 +344,11 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         return Discrete(self.num_actions)
 
     # ----------------------------------------------------------------- dynamics
+    def _num_poses(self, H: int, W: int) -> int:
+        return (grid.NUM_ORIENTATIONS if self.embodied else 1) * H * W
+
     def _num_words(self, H: int, W: int) -> int:
-        poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * H * W
-        return -(-poses // ROW_BITS)
+        return -(-self._num_poses(H, W) // ROW_BITS)
 
     @staticmethod
     def _checked_loop_rule(rule: str) -> str:
@@ -373,13 +433,12 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if self.partial:
             empty = jnp.zeros((H + 2 * params.view_radius,), jnp.uint32)
             seen, _ = self._look(params, level, empty, pose[-2:])
-        visited = path = None
+        visited = repeat = None
         if self._checked_loop_rule(params.loop_rule) == "revisit":
             visited = self._pose_bits(pose, H, W)
         else:
-            index = self._pose_index(pose, H, W).astype(jnp.int16)
-            path = jnp.zeros((params.max_steps + 1,), jnp.int16).at[0].set(index)
-        state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, path=path,
+            repeat = repeat_start(self._pose_index(pose, H, W), params.max_steps, self._num_poses(H, W))
+        state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, repeat=repeat,
                                 seen=seen)
         return self.get_obs(state, params), state
 
@@ -418,7 +477,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         # Materialise the new pose (a gather is a fusion root): otherwise XLA re-derives the
         # whole transition in every fusion over the visited words (once per word).
         new_pose = jnp.stack([state.pose, new_pose])[acts.astype(jnp.int32)]
-        seen, visited, path = state.seen, state.visited, state.path
+        seen, visited, repeat = state.seen, state.visited, state.repeat
         grew = None
         if self.partial:
             seen, grew = self._look(params, state.level, seen, new_pos)
@@ -430,9 +489,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
                 visited = jnp.where(grew, jnp.zeros_like(visited), visited)
             visited = visited | self._pose_bits(new_pose, H, W)
         else:
-            n = jnp.minimum(state.time + 1, params.max_steps)
-            path = path.at[n].set(index.astype(jnp.int16))
-            revisit = repeats_cycle(path, n)
+            repeat, revisit = repeat_step(repeat, index, jnp.minimum(state.time + 1, params.max_steps))
         loop = (acts & revisit) if params.loop_detection else jnp.zeros((), bool)
 
         success = is_done & jnp.all(pos == params.target[state.level])
@@ -445,7 +502,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             FAILURE_NONE,
         ).astype(jnp.int32)
 
-        new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, path=path, seen=seen)
+        new_state = NavigationState(level=state.level, pose=new_pose, time=time, visited=visited, repeat=repeat, seen=seen)
         info = {"success": success, "failure": failure}
         return self.get_obs(new_state, params), new_state, success.astype(jnp.float32), terminated, truncated, info
 

@@ -340,6 +340,38 @@ def reference_check_repeat(path: list, offset: int = 5) -> bool:
     return False
 
 
+def _looping_sequences(rng: np.random.Generator, count: int, length: int, poses: int) -> np.ndarray:
+    """Pose-index sequences that often go back to a pose 1..11 steps earlier, so cycles of
+    many periods (and near-misses) occur."""
+    out = np.zeros((count, length), np.int32)
+    for i in range(count):
+        seq = [int(rng.integers(poses))]
+        for _ in range(length - 1):
+            back = int(rng.integers(1, min(len(seq), 12) + 1))
+            seq.append(seq[-back] if rng.random() < 0.8 else int(rng.integers(poses)))
+        out[i] = seq
+    return out
+
+
+@pytest.mark.parametrize("table", [True, False])
+@pytest.mark.parametrize("max_steps, poses", [(60, 40), (300, 3000)])  # uint8 and int16 buffers
+def test_repeat_step_matches_the_reference_check_on_random_paths(table: bool, max_steps: int, poses: int) -> None:
+    """The incremental rule (run counters, optional time table) against check_repeat on every
+    prefix of random paths, for both ways of finding r and both buffer dtypes."""
+    rng = np.random.default_rng(max_steps + table)
+    paths = _looping_sequences(rng, 100, max_steps + 1, poses)
+
+    def flags(path: jax.Array) -> jax.Array:
+        state = nav.repeat_start(path[0], max_steps, poses, table=table)
+        step = lambda s, n: nav.repeat_step(s, path[n], n)
+        return jax.lax.scan(step, state, jnp.arange(1, max_steps + 1))[1]
+
+    got = np.asarray(jax.jit(jax.vmap(flags))(jnp.asarray(paths)))
+    expected = np.array([[reference_check_repeat(list(p[: n + 1])) for n in range(1, max_steps + 1)] for p in paths])
+    assert expected.sum() > 20  # the sequences do loop
+    np.testing.assert_array_equal(got, expected)
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_repeat_rule_is_the_default(mode: str) -> None:
     params = one_level(ENVS[mode], corridor(), (2, 1, 1) if mode == EMBODIED else (1, 1), (1, 7))
