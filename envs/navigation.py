@@ -127,11 +127,11 @@ def repeat_sizes(max_steps: int, poses: int) -> tuple[int, Any, Any, Any]:
     A loop needs 2 r <= n + 1 <= max_steps + 1, so only distances r <= M = (max_steps + 1) // 2
     matter (M >= REPEAT_OFFSET so that p_{n - offset} is always in the buffer). Poses are
     stored as uint8 when they fit (sentinel ``poses``: no pose yet), else int16; run counters
-    saturate at M; times are uint8 / int16 with the dtype's maximum meaning "never"."""
+    saturate at M; times are uint8 / int16 / int32 with the dtype's maximum meaning "never"."""
     M = max((max_steps + 1) // 2, REPEAT_OFFSET)
     pose_dtype = jnp.uint8 if poses < 255 else jnp.int16
     run_dtype = jnp.uint8 if M < 255 else jnp.int16
-    time_dtype = jnp.uint8 if max_steps < 255 else jnp.int16
+    time_dtype = jnp.uint8 if max_steps < 255 else jnp.int16 if max_steps < 2**15 - 1 else jnp.int32
     return M, pose_dtype, run_dtype, time_dtype
 
 
@@ -231,8 +231,8 @@ class NavigationParams(EnvParams):
 class NavigationState:
     """level: bank index; pose: (r, c) or (o, r, c); time: steps taken; visited (loop rule
     "revisit"): uint32 words, bit o*H*W + r*W + c set for the poses visited since the view
-    last grew; repeat (loop rule "repeat"): ``RepeatState``; seen: (H + 2R,) uint32 bit-packed seen map (bit
-    c + R of word r + R), None if fully observable."""
+    last grew; repeat (loop rule "repeat"): ``RepeatState``; seen: (H + 2R,) uint32 bit-packed
+    seen map (bit c + R of word r + R), None if fully observable."""
 
     level: jax.Array
     pose: jax.Array
