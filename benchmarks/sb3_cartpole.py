@@ -18,13 +18,12 @@ how often each implementation fails to solve the task in this budget. Writes
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from sb3_corridor import git_commit, run_jax_snippet, write_json  # the script's folder is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 SOLVED = 475.0
@@ -60,11 +59,6 @@ def summary(returns: list[float]) -> dict:
             "solved_seeds": int((r >= SOLVED).sum()), "seeds": len(returns)}
 
 
-def _git_commit() -> str:
-    proc = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=REPO)
-    return proc.stdout.strip()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
@@ -83,18 +77,15 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.seeds):
         sb3.append(sb3_return(seed))
         print(f"SB3 seed {seed}: {sb3[-1]:.1f} ({time.perf_counter() - t0:.0f}s)", flush=True)
-    proc = subprocess.run([args.jax_python, "-c", JAX_SNIPPET, str(args.seeds), "5"], capture_output=True, text=True,
-                          cwd=REPO, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
-    if proc.returncode != 0:
-        print(proc.stderr[-2000:], file=sys.stderr)
+    jax_result = run_jax_snippet(args.jax_python, JAX_SNIPPET, args.seeds, 5)
+    if jax_result is None:
         return 1
-    jax_result = json.loads(proc.stdout.strip().splitlines()[-1])
     result = {
         "task": "CartPole-v1, PPO, rl-zoo settings, 1e5 steps; metric: mean return of the last 100 training episodes",
         "solved_threshold": SOLVED,
         "sb3": summary(sb3),
         "jaxplan": {**summary(jax_result.pop("returns")), **jax_result},
-        "provenance": {"git_commit": _git_commit(), "command": " ".join(["benchmarks/sb3_cartpole.py", *sys.argv[1:]]),
+        "provenance": {"git_commit": git_commit(), "command": " ".join(["benchmarks/sb3_cartpole.py", *sys.argv[1:]]),
                        "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                                     "gymnasium": gymnasium.__version__}},
     }
@@ -102,12 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         s = result[name]
         print(f"{name}: mean {s['mean']:.1f} +- {s['std']:.1f}, min {s['min']:.1f}, "
               f"{s['solved_seeds']}/{s['seeds']} seeds >= {SOLVED:.0f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(out)
-    print(f"wrote {out}")
+    write_json(args.out, result)
     return 0
 
 

@@ -68,6 +68,32 @@ class NumpyCorridor(gymnasium.Env):
         return self._obs(), 0.0, False, False, {}
 
 
+def git_commit() -> str:
+    """HEAD of this checkout (the provenance of a result file these scripts write)."""
+    return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
+
+
+def run_jax_snippet(python: str, snippet: str, *args: object):
+    """Run ``snippet`` with the project's Python (jaxplan lives there, not in this venv) and
+    return the JSON its last output line holds; None (its stderr printed) if it failed."""
+    proc = subprocess.run([python, "-c", snippet, *map(str, args)], capture_output=True, text=True, cwd=REPO,
+                          env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
+    if proc.returncode != 0:
+        print(proc.stderr[-2000:], file=sys.stderr)
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def write_json(path: str, result: dict) -> None:
+    """Write ``result`` to ``path`` atomically (a temporary file beside it, then a rename)."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out}")
+
+
 def sb3_steps_per_second(length: int, seed: int, total_steps: int) -> tuple[float, float]:
     import torch
     from stable_baselines3 import PPO
@@ -113,22 +139,16 @@ def main(argv: list[str] | None = None) -> int:
               "sb3": {"steps_per_second_median": sb3_sps, "per_seed": [s for s, _ in sb3],
                       "returns": [r for _, r in sb3]}}
     if args.jax_python:
-        proc = subprocess.run([args.jax_python, "-c", JAX_SNIPPET, str(args.length), str(args.seeds)],
-                              capture_output=True, text=True, cwd=REPO, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
-        if proc.returncode != 0:
-            print(proc.stderr[-2000:], file=sys.stderr)
+        jax_result = run_jax_snippet(args.jax_python, JAX_SNIPPET, args.length, args.seeds)
+        if jax_result is None:
             return 1
-        jax_result = json.loads(proc.stdout.strip().splitlines()[-1])
         result["jaxplan"] = jax_result
         result["speed_ratio_jax_vs_sb3"] = jax_result["steps_per_second"] / sb3_sps
         result["speed_ratio_per_seed"] = (jax_result["steps_per_second"] / args.seeds) / sb3_sps
         print(f"jaxplan PPO corridor-{args.length}: {jax_result['steps_per_second']:.0f} steps/s summed over "
               f"{args.seeds} vmapped seeds (compile {jax_result['compile_seconds']:.1f}s excluded): "
               f"{result['speed_ratio_jax_vs_sb3']:.1f}x SB3")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
+    write_json(args.out, result)
     return 0
 
 

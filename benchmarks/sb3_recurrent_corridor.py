@@ -22,17 +22,14 @@ Not part of jaxplan (torch, SB3 and sb3-contrib are never runtime dependencies):
 from __future__ import annotations
 
 import argparse
-import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sb3_corridor import STEPS, NumpyCorridor  # noqa: E402
+from sb3_corridor import STEPS, NumpyCorridor, git_commit, run_jax_snippet, write_json  # the script's folder is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -72,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jax-python", default=str(REPO / ".venv" / "bin" / "python"))
     parser.add_argument("--out", default=str(REPO / "results" / "soap-corridor" / "sb3_recurrent_ppo.json"))
     args = parser.parse_args(argv)
+    if args.seeds < 1:
+        print("sb3_recurrent_corridor: error: --seeds must be >= 1", file=sys.stderr)
+        return 2
     import sb3_contrib
     import stable_baselines3
     import torch
@@ -79,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "what": "mean return of the last 100 training episodes, per seed (seeds 0..N-1)",
         "config": "SOAP authors' ppo_lstm.yml corridor-l{L} entries (see module docstring)",
+        "provenance": {"git_commit": git_commit(),
+                       "command": " ".join(["benchmarks/sb3_recurrent_corridor.py", *sys.argv[1:]])},
         "versions": {"sb3-contrib": sb3_contrib.__version__, "stable-baselines3": stable_baselines3.__version__,
                      "torch": torch.__version__, "python": platform.python_version()},
         "lengths": {},
@@ -89,24 +91,15 @@ def main(argv: list[str] | None = None) -> int:
                  "recurrent_ppo_mean": float(np.mean([r for r, _ in runs])),
                  "recurrent_ppo_seconds": [s for _, s in runs]}
         if args.jax_python:
-            proc = subprocess.run([args.jax_python, "-c", JAX_SNIPPET, str(length), str(args.seeds)],
-                                  capture_output=True, text=True, cwd=REPO,
-                                  env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
-            if proc.returncode != 0:
-                print(proc.stderr[-2000:], file=sys.stderr)
+            ours = run_jax_snippet(args.jax_python, JAX_SNIPPET, length, args.seeds)
+            if ours is None:
                 return 1
-            ours = json.loads(proc.stdout.strip().splitlines()[-1])
             entry.update(jaxplan_ppo_lstm=ours, jaxplan_ppo_lstm_mean=float(np.mean(ours)))
         result["lengths"][str(length)] = entry
         print(f"corridor-{length}: RecurrentPPO {entry['recurrent_ppo_mean']:.2f} "
               f"{[round(r, 2) for r in entry['recurrent_ppo']]}"
               + (f"; jaxplan ppo-lstm {entry['jaxplan_ppo_lstm_mean']:.2f}" if args.jax_python else ""), flush=True)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(out)
-    print(f"wrote {out}")
+    write_json(args.out, result)
     return 0
 
 
