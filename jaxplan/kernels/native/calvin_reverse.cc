@@ -17,11 +17,14 @@
 //
 // Layout is batch-last, (..., H, W, B), as everywhere in the engine. Every batch lane is
 // independent (the motion kernel is shared or per lane), so the work is split into blocks
-// of kLanes = 16 lanes, each run through all L backups with its own cache-resident
-// scratch, and the blocks are spread over XLA's intra-op thread pool. A block's lanes are
-// one vector (GCC vector extensions: one AVX-512 register, two AVX2 ones); the one-hot
-// structure of dQ is used through per-lane selects, and for a shared kernel the chosen
-// action's weights are one permute per offset. Per backup there are two passes over the
+// of kLanes lanes, each run through all L backups with its own cache-resident scratch,
+// and the blocks are spread over XLA's intra-op thread pool. A block's lanes are one
+// machine vector (GCC vector extensions): 16 with AVX-512, 8 otherwise. A 16-lane vector
+// on an AVX2 machine (two registers each) ran the reverse pass 6.7 times slower than 8
+// lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time permute of a
+// two-register vector and the spills of the per-offset arrays. The one-hot
+// structure of dQ is used through per-lane selects, and for a shared kernel with at most
+// kLanes actions the chosen action's weights are one permute per offset. Per backup there are two passes over the
 // cells: the first recomputes Q and its argmax and does everything but accP, the second accP with its sums in registers
 // (two actions at a time, the terminal action skipped: it has no kernel). Each lane's
 // arithmetic is the same whatever the segment lengths, so both memory strategies, which
@@ -40,7 +43,11 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+#if defined(__AVX512F__)
 constexpr int kLanes = 16;
+#else
+constexpr int kLanes = 8;
+#endif
 constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 
@@ -56,8 +63,8 @@ struct Problem {
   float* accP;          // (A, D, B)        in/out
 };
 
-// One vector of kLanes batch lanes (GCC/Clang vector extensions: one AVX-512 register,
-// two AVX2 ones, ...), and its integer and mask twin.
+// One vector of kLanes batch lanes (GCC/Clang vector extensions: one AVX-512 or one AVX2
+// register), and its integer and mask twin.
 typedef float vf __attribute__((vector_size(4 * kLanes)));
 typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
 
