@@ -33,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", default=None, help="number of seeds (overrides the preset)")
     b.add_argument("--out", default="results", help="output folder (default: results)")
     b.add_argument("--cache", default=None, help="dataset/checkpoint cache (default: $JAXPLAN_CACHE or ~/.cache/jaxplan)")
-    b.add_argument("--fresh", action="store_true", help="ignore a partial earlier run instead of resuming it")
+    b.add_argument("--fresh", action="store_true", help="start over: ignore a partial earlier run and its training checkpoints instead of resuming")
     return p
 
 

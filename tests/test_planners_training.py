@@ -149,6 +149,7 @@ class FakeContext:
     out_dir: Path
     cache_dir: Path
     kill_after_epoch: int | None = None
+    fresh: bool = False
     messages: list = field(default_factory=list)
 
     def progress(self, message: str) -> None:
@@ -195,6 +196,16 @@ def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
     suite.write_artifacts([], tmp_path / "out", "test", options, {cfg.label: result.extras})
     assert (tmp_path / "out" / "figures" / "vin__fully-observable__standard.png").stat().st_size > 1000
     assert (tmp_path / "out" / "training_curves.png").exists()
+
+
+def test_a_fresh_run_ignores_the_checkpoint_of_a_killed_one(tmp_path, tiny_suite_options):
+    cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0,), tiny_suite_options)
+    with pytest.raises(Killed):
+        suite.run_configuration(cfg, FakeContext(tmp_path / "out", tmp_path / "cache", kill_after_epoch=1))
+    ctx = FakeContext(tmp_path / "out", tmp_path / "cache", fresh=True)
+    suite.run_configuration(cfg, ctx)
+    assert not any(m.startswith("resumed from") for m in ctx.messages), ctx.messages
+    assert [m.split(":")[0] for m in ctx.messages if m.startswith("epoch")] == ["epoch 1/2", "epoch 2/2"]
 
 
 def test_a_seeds_numbers_do_not_depend_on_how_many_seeds_run(tmp_path, tiny_suite_options):

@@ -17,9 +17,10 @@ Seeds run as one vmapped program per epoch (``cfg.seed_batch`` seeds at a time, 
 preset's seed count by default: ``jaxplan.runner.seeds.map_seed_batches``); after every
 epoch the stacked training state is
 saved under ``cache_dir/checkpoints/planners`` (keyed by configuration and seeds), so a
-killed run resumes at its last finished epoch; the file is deleted once the configuration
-is done. (The seeds are vmapped here rather than through ``ctx.run_seeds``, so that the
-state can be saved between epochs; they are not sharded over several devices.)
+killed run resumes at its last finished epoch (a ``--fresh`` run ignores it); the file is
+deleted once the configuration is done. (The seeds are vmapped here rather than through
+``ctx.run_seeds``, so that the state can be saved between epochs; they are not sharded over
+several devices.)
 
 Metrics per seed: ``success`` and ``spl`` (fractions), ``collision_share`` (fully
 observable only, else None), ``val_loss`` and ``best_epoch`` (1-based) of the selected
@@ -223,7 +224,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     state = map_seed_batches(init, raw_keys, width=width)
     ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds, width)
     history: list[dict[str, list[float]]] = []
-    restored = load_checkpoint(ckpt, state)
+    restored = None if ctx.fresh else load_checkpoint(ckpt, state)
     if restored is not None:
         state, history = restored
         ctx.progress(f"resumed from {ckpt.name} after epoch {len(history)}")

@@ -52,6 +52,7 @@ class Context:
     out_dir: Path
     cache_dir: Path
     log: Callable[[str], None]
+    fresh: bool = False
 
     def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
                   seed_batch: int | None = None) -> SeedRun:
@@ -156,7 +157,7 @@ def run_suite(
     except OSError as e:
         raise UserError(f"cannot create output folder {out_dir}: {e.strerror or e}") from None
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    ctx = Context(out_dir=out_dir, cache_dir=cache, log=log)
+    ctx = Context(out_dir=out_dir, cache_dir=cache, log=log, fresh=fresh)
     seeds_used = configs[0].seeds
     fp = res.fingerprint(preset_name, seeds_used)
     partial = res.PartialRun(out_dir, preset_name, fp)
