@@ -22,10 +22,10 @@
 // machine vector (GCC vector extensions): 16 with AVX-512, 8 otherwise. A 16-lane vector
 // on an AVX2 machine (two registers each) ran the reverse pass 6.7 times slower than 8
 // lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time permute of a
-// two-register vector and the spills of the per-offset arrays. The one-hot
-// structure of dQ is used through per-lane selects, and for a shared kernel with at most
-// kLanes actions the chosen action's weights are one permute per offset. Per backup there are two passes over the
-// cells: the first recomputes Q and its argmax and does everything but accP, the second accP with its sums in registers
+// two-register vector and the spills of the per-offset arrays. The one-hot structure of
+// dQ is used through per-lane selects, and for a shared kernel with at most kLanes
+// actions the chosen action's weights are one permute per offset. Per backup there are
+// two passes over the cells: the first recomputes Q and its argmax and does everything but accP, the second accP with its sums in registers
 // (two actions at a time, the terminal action skipped: it has no kernel). Each lane's
 // arithmetic is the same whatever the segment lengths, so both memory strategies, which
 // call this per segment or once, give the same numbers.
