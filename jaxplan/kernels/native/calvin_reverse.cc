@@ -25,8 +25,9 @@
 // two-register vector and the spills of the per-offset arrays. The one-hot structure of
 // dQ is used through per-lane selects, and for a shared kernel with at most kLanes
 // actions the chosen action's weights are one permute per offset. Per backup there are
-// two passes over the cells: the first recomputes Q and its argmax and does everything but accP, the second accP with its sums in registers
-// (two actions at a time, the terminal action skipped: it has no kernel). Each lane's
+// two passes over the cells: the first recomputes Q and its argmax and does everything
+// but accP, the second accP with its sums in registers (two actions at a time, the
+// terminal action skipped: it has no kernel). Each lane's
 // arithmetic is the same whatever the segment lengths, so both memory strategies, which
 // call this per segment or once, give the same numbers.
 
