@@ -558,14 +558,14 @@ def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, 
     def plain_scores(params):
         p = params["params"]
         h = conv(maps, p["reward_hidden"]["kernel"]) + p["reward_hidden"]["bias"]
-        r = conv(h, p["reward"]["kernel"]) + p["reward"]["bias"]
-        q_reward = conv(r, p["q_reward_kernel"])  # (B, H, W, O * L), channel o * L + l
+        r = conv(h, p["reward"]["kernel"])  # the reference's 1x1 reward layer has no bias
+        q_reward = conv(r, p["q_reward_kernel"]) + p["q_reward_bias"]  # (B, H, W, O * L), channel o * L + l
         by_orientation = lambda q: q.reshape(q.shape[:3] + (O, q_channels))
         q = q_reward
         for _ in range(iterations):
             v = by_orientation(q).max(-1)  # (B, H, W, O)
-            q = q_reward + 0.99 * conv(v, p["q_value_kernel"])
-        scores = by_orientation(q) @ p["policy"]["kernel"] + p["policy"]["bias"]  # (B, H, W, O, A)
+            q = q_reward + 0.99 * (conv(v, p["q_value_kernel"]) + p["q_value_bias"])
+        scores = by_orientation(q) @ p["policy"]["kernel"]  # (B, H, W, O, A); no bias, as in the reference
         scores = scores.transpose(0, 4, 3, 1, 2)
         return scores if embodied else scores[:, :, 0]
 
@@ -576,5 +576,33 @@ def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, 
     g_plain = jax.grad(lambda p: jnp.sum(w * plain_scores(p)))(params)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g_ours), jax.tree_util.tree_leaves(g_plain)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-        unused = iterations == 0 and "q_value_kernel" in jax.tree_util.keystr(path)  # no backup: no gradient
+        unused = iterations == 0 and "q_value" in jax.tree_util.keystr(path)  # no backup: no gradient
         assert (np.abs(b).max() > 0) != unused
+
+
+def test_vin_starts_from_the_reference_initialisers_so_its_iteration_does_not_blow_up():
+    """VIN's layers start as the CALVIN repository's PyTorch layers do: weights and biases
+    U(+-1/sqrt(fan_in)), the reward's 1x1 and the policy layer without bias. The scale is
+    what matters: the value after K = 40 backups at initialisation stays within a few orders
+    of the reward's (with flax's lecun_normal, 3 times the variance, it is about 1e13 and
+    training found no policy that reaches a target; at K = 100 its value and gradient
+    overflowed to inf for 2 of 5 initialisation keys)."""
+    model = make_model("vin", False, 40, hidden=64)
+    walls = jax.vmap(lambda k: wilson_maze(k, 7, 7))(jax.random.split(jax.random.key(0), 4))
+    maps = jnp.stack([walls.astype(jnp.float32), jnp.zeros(walls.shape)], -1).at[:, 7, 7, 1].set(1.0)
+    peaks, bounds_ok = [], True
+    for seed in range(9):
+        params = model.init(jax.random.key(seed), maps)["params"]
+        for name, fan_in in (("q_reward_kernel", 9), ("q_reward_bias", 9), ("q_value_kernel", 9), ("q_value_bias", 9),
+                             ("policy", 40), ("reward_hidden", 18)):
+            leaf = params[name]["kernel"] if isinstance(params[name], dict) else params[name]
+            bounds_ok &= float(jnp.abs(leaf).max()) <= fan_in ** -0.5
+        peaks.append(float(jnp.abs(model.apply({"params": params}, maps).value).max()))
+    assert "bias" not in params["reward"] and "bias" not in params["policy"]
+    assert bounds_ok
+    assert np.median(peaks) < 1e3, peaks
+    deep = make_model("vin", False, 100, hidden=64)
+    loss = lambda p: jnp.sum(jax.nn.log_softmax(deep.apply(p, maps).scores, axis=1)[:, 0])
+    for seed in range(5):
+        grads = jax.grad(loss)(deep.init(jax.random.key(seed), maps))
+        assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads)), seed

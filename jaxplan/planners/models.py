@@ -123,13 +123,33 @@ class Conv(nn.Module):
 
     features: int
     kernel_size: tuple[int, int]
+    torch_init: bool = False  # PyTorch's Conv2d initialisers instead (``torch_uniform``)
+    use_bias: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kh, kw = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return patch_conv2d(x, kernel) + bias
+        shape = (kh, kw, x.shape[-1], self.features)
+        fan_in = kh * kw * x.shape[-1]
+        kernel_init = torch_uniform(fan_in) if self.torch_init else nn.initializers.lecun_normal()
+        kernel = self.param("kernel", kernel_init, shape)
+        y = patch_conv2d(x, kernel)
+        if not self.use_bias:
+            return y
+        bias_init = torch_uniform(fan_in) if self.torch_init else nn.initializers.zeros_init()
+        return y + self.param("bias", bias_init, (self.features,))
+
+
+def torch_uniform(fan_in: int):
+    """PyTorch's default initialiser for ``nn.Conv2d`` and ``nn.Linear`` weights and biases,
+    U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming_uniform with a = sqrt(5)), fan_in = input
+    channels x kernel area: what the reference implementations' layers start from."""
+    bound = 1.0 / float(fan_in) ** 0.5
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
 
 
 def conv2d_batch_last(x: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -246,6 +266,12 @@ class VIN(nn.Module):
     convolution of kernel (O, 3, 3) over the full orientation axis is a 2D convolution with
     O input channels); V(o) = max over the l_q channels of orientation o; the policy layer
     l_q -> A is shared over orientations.
+
+    Layers and initialisers are the CALVIN repository's (PyTorch defaults, ``torch_uniform``):
+    conv_r and conv_v with biases, the reward's 1x1 and the policy layer without. The scale
+    matters: with flax's lecun_normal (3 times the variance) the iteration's gain at
+    initialisation is about 2.2 a backup, so V reaches about 1e13 after K = 40 (about 1e2 with
+    PyTorch's), and training then found no policy that reaches a target (0% success).
     """
 
     num_actions: int
@@ -265,21 +291,24 @@ class VIN(nn.Module):
     ) -> Plan:
         A, O, L = self.num_actions, self.num_orientations, self.q_channels
         B, H, W, _ = maps.shape
-        h = Conv(self.hidden, (3, 3), name="reward_hidden")(maps)
-        reward = Conv(1, (1, 1), name="reward")(h)  # (B, H, W, 1)
-        init = nn.initializers.lecun_normal()
-        w_r = self.param("q_reward_kernel", init, (3, 3, 1, L * O))
-        w_v = self.param("q_value_kernel", init, (3, 3, O, L * O))
+        h = Conv(self.hidden, (3, 3), torch_init=True, name="reward_hidden")(maps)
+        reward = Conv(1, (1, 1), torch_init=True, use_bias=False, name="reward")(h)  # (B, H, W, 1)
+        w_r = self.param("q_reward_kernel", torch_uniform(9), (3, 3, 1, L * O))
+        b_r = self.param("q_reward_bias", torch_uniform(9), (L * O,))
+        w_v = self.param("q_value_kernel", torch_uniform(9 * O), (3, 3, O, L * O))
+        b_v = self.param("q_value_bias", torch_uniform(9 * O), (L * O,))
         # The iterations run batch-last: V (O, H, W, B), Q (O, L, H, W, B) (fast on CPU).
         to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
-        q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r))
-        default = q_reward.max(axis=1)  # (O, H, W, B)
+        q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r) + b_r[:, None, None, None])
+        default = q_reward.max(axis=1)  # (O, H, W, B): V_0 = max_l conv_r(R)
+        K = self.iterations if iterations is None else iterations
+        if K > 0:  # every backup adds gamma * conv_v(V) with its bias: R_l = conv_r(R)_l + gamma b_v[l]
+            q_reward = q_reward + self.gamma * to_q(b_v[:, None, None, None])
         if v0 is not None:
             v0 = v0.reshape(B, O, H, W).transpose(1, 2, 3, 0).astype(default.dtype)
             V = v0 if warm is None else jnp.where(jnp.asarray(warm, bool), v0, default)
         else:
             V = default
-        K = self.iterations if iterations is None else iterations
         # The backup is CALVIN's with the l_q channels as actions, motion kernels w_v (not
         # normalised), availability 1 and no terminal action: Q_l = R_l + gamma sum_d
         # w_v[d, l] V(s + d), V = max_l Q_l. The shared kernel runs it (and its hand-written
@@ -293,7 +322,8 @@ class VIN(nn.Module):
                                             terminal_action=None, v0=V)
         q = q[None] if O == 1 else q.transpose(1, 0, 2, 3, 4)  # (O, L, H, W, B)
         value = q.max(axis=1).transpose(3, 0, 1, 2)  # (B, O, H, W)
-        scores = nn.Dense(A, name="policy")(q.transpose(4, 2, 3, 0, 1))  # (B, H, W, O, A)
+        scores = nn.Dense(A, use_bias=False, kernel_init=torch_uniform(L), name="policy")(
+            q.transpose(4, 2, 3, 0, 1))  # (B, H, W, O, A)
         scores = scores.transpose(0, 4, 3, 1, 2)  # (B, A, O, H, W)
         reward_map = jnp.broadcast_to(reward[..., 0][:, None], (B, O, H, W))
         if O == 1:

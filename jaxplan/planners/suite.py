@@ -71,7 +71,7 @@ LOSS_VARIANTS = {"standard": ("standard", ("lq", "lp", "la")), "reweighted": ("r
                  "lq+la": ("reweighted", ("lq", "la"))}
 VARIANTS = tuple(LOSS_VARIANTS)
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: VIN with the reference (PyTorch) initialisers and its q biases
 DATA_OPTIONS = {"train_mazes": 4000, "val_mazes": 1000, "test_mazes": 1000, "curve_mazes": 0, "data_seed": 0,
                 "maze_cells": 7, "min_moves": 15}
 CONFIG_OPTIONS = ("epochs", "batch_size", "hidden", "iterations", "learning_rate", "lr_schedule", "rollout_batch",
