@@ -584,9 +584,8 @@ def test_vin_starts_from_the_reference_initialisers_so_its_iteration_does_not_bl
     """VIN's layers start as the CALVIN repository's PyTorch layers do: weights and biases
     U(+-1/sqrt(fan_in)), the reward's 1x1 and the policy layer without bias. The scale is
     what matters: the value after K = 40 backups at initialisation stays within a few orders
-    of the reward's (with flax's lecun_normal, 3 times the variance, it is about 1e13 and
-    training found no policy that reaches a target; at K = 100 its value and gradient
-    overflowed to inf for 2 of 5 initialisation keys)."""
+    of the reward's (with flax's lecun_normal, 3 times the variance, it is about 1e13; at
+    K = 100 its value and gradient overflowed to inf for 2 of 5 initialisation keys)."""
     model = make_model("vin", False, 40, hidden=64)
     walls = jax.vmap(lambda k: wilson_maze(k, 7, 7))(jax.random.split(jax.random.key(0), 4))
     maps = jnp.stack([walls.astype(jnp.float32), jnp.zeros(walls.shape)], -1).at[:, 7, 7, 1].set(1.0)

@@ -270,8 +270,8 @@ class VIN(nn.Module):
     Layers and initialisers are the CALVIN repository's (PyTorch defaults, ``torch_uniform``):
     conv_r and conv_v with biases, the reward's 1x1 and the policy layer without. The scale
     matters: with flax's lecun_normal (3 times the variance) the iteration's gain at
-    initialisation is about 2.2 a backup, so V reaches about 1e13 after K = 40 (about 1e2 with
-    PyTorch's), and training then found no policy that reaches a target (0% success).
+    initialisation is about 2.2 a backup, so V reaches about 1e13 after K = 40 (a median of
+    about 6 with PyTorch's) and overflows to inf at K = 100 for some keys.
     """
 
     num_actions: int
