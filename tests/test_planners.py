@@ -589,16 +589,15 @@ def test_vin_starts_from_the_reference_initialisers_so_its_iteration_does_not_bl
     model = make_model("vin", False, 40, hidden=64)
     walls = jax.vmap(lambda k: wilson_maze(k, 7, 7))(jax.random.split(jax.random.key(0), 4))
     maps = jnp.stack([walls.astype(jnp.float32), jnp.zeros(walls.shape)], -1).at[:, 7, 7, 1].set(1.0)
-    peaks, bounds_ok = [], True
+    peaks = []
     for seed in range(9):
         params = model.init(jax.random.key(seed), maps)["params"]
         for name, fan_in in (("q_reward_kernel", 9), ("q_reward_bias", 9), ("q_value_kernel", 9), ("q_value_bias", 9),
                              ("policy", 40), ("reward_hidden", 18)):
             leaf = params[name]["kernel"] if isinstance(params[name], dict) else params[name]
-            bounds_ok &= float(jnp.abs(leaf).max()) <= fan_in ** -0.5
+            assert float(jnp.abs(leaf).max()) <= fan_in ** -0.5, (name, seed)
         peaks.append(float(jnp.abs(model.apply({"params": params}, maps).value).max()))
     assert "bias" not in params["reward"] and "bias" not in params["policy"]
-    assert bounds_ok
     assert np.median(peaks) < 1e3, peaks
     deep = make_model("vin", False, 100, hidden=64)
     loss = lambda p: jnp.sum(jax.nn.log_softmax(deep.apply(p, maps).scores, axis=1)[:, 0])
