@@ -62,6 +62,11 @@ class Environment(Generic[TState, TParams]):
     #: environment's observation need not be the wrapper's).
     observation_from_state: bool = False
 
+    #: False when ``step`` never reads its key (deterministic transitions):
+    #: ``envs.wrappers.AutoReset`` then hands the key to ``reset`` whole instead of
+    #: splitting it (a threefry evaluation per environment and step). Wrappers inherit True.
+    step_uses_key: bool = True
+
     def get_obs(self, state: TState, params: TParams) -> PyTree:
         """The observation of ``state``, where ``observation_from_state`` is True."""
         raise NotImplementedError

@@ -44,7 +44,10 @@ uniformly with its key: a gather, no maze generation inside reset or step.
 
 Speed: the wall map is also kept bit-packed (one uint32 per padded row, so W + 2R <= 32,
 ``envs.visibility.pack_rows``), and so is the seen map in the state; a move reads two row
-words, the view five, and everything else is elementwise on a few words per env.
+words, the view five, and everything else is elementwise on a few words per env. The fully
+observable map of each level is built once in the params (``maps``), so an observation is
+one row copy, and the step declares that it ignores its key (``step_uses_key = False``), so
+auto-reset skips a key split per env and step.
 """
 
 from __future__ import annotations
@@ -205,8 +208,11 @@ class NavigationParams(EnvParams):
 
     walls (N, H, W) bool (True = wall); start (N, 2) = (r, c), or (N, 3) = (o, r, c) in
     embodied mode; target (N, 2); wall_rows (N, H + 2R) uint32, the same walls padded by R
-    wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these, so
-    change levels through ``make_params``, not ``replace(walls=...)``). Static: ``max_steps``
+    wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these);
+    maps (N, H, W, 2) float32, fully observable mode only, each level's observation map
+    [wall, target one-hot], built once so that an observation is one row copy
+    (``NavigationEnv.get_obs``). Change levels through ``make_params``, not
+    ``replace(walls=...)``. Static: ``max_steps``
     (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``,
     ``loop_rule`` (``LOOP_RULES``, module docstring), ``visibility`` (``envs.visibility``
     ``VISIBILITY_RULES``).
@@ -216,6 +222,7 @@ class NavigationParams(EnvParams):
     start: jax.Array
     target: jax.Array
     wall_rows: jax.Array
+    maps: Optional[jax.Array] = None
     view_radius: int = struct.field(pytree_node=False, default=DEFAULT_RADIUS)
     backward_enabled: bool = struct.field(pytree_node=False, default=False)
     loop_detection: bool = struct.field(pytree_node=False, default=True)
@@ -246,6 +253,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
     """Grid navigation in one of ``MODES`` (module docstring)."""
 
     observation_from_state = True
+    step_uses_key = False  # deterministic transitions
 
     def __init__(
         self, mode: str, render_scale: int = 16, default_num_levels: int = 1024, visibility: str = DEFAULT_RULE
@@ -316,6 +324,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             start=start,
             target=target,
             wall_rows=pack_rows(walls, view_radius),
+            maps=None if self.partial else level_maps(walls, target),
             max_steps=steps,
             view_radius=int(view_radius),
             backward_enabled=bool(backward_enabled),
@@ -412,16 +421,22 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         return _bit(rows[R : R + H, None], jnp.arange(R, R + W, dtype=jnp.uint32)[None, :])
 
     def get_obs(self, state: NavigationState, params: NavigationParams) -> dict[str, jax.Array]:
-        """The observation of ``state`` (module docstring): what ``reset`` and ``step`` return."""
+        """The observation of ``state`` (module docstring): what ``reset`` and ``step`` return.
+
+        Fully observable: the level's row of ``params.maps``, gathered as one flat row of
+        H*W*2 floats. XLA:CPU copies a whole-row gather as a block, where a gather of an
+        (H, W, C) slice, or a map built elementwise from the level's walls, runs a scalar
+        index computation per cell: at batch 4096 the row copy was 6-9 times faster."""
+        N, H, W = params.walls.shape
+        if not self.partial:
+            if params.maps is None:
+                raise ValueError("fully observable params need maps: build them with this env's make_params")
+            return {"map": params.maps.reshape(N, -1)[state.level].reshape(H, W, -1), "pose": state.pose}
         walls = params.walls[state.level]
         target = params.target[state.level]
-        H, W = walls.shape
         is_target = (jnp.arange(H)[:, None] == target[0]) & (jnp.arange(W)[None, :] == target[1])
-        if self.partial:
-            seen = self._unpack(state.seen, params.view_radius, H, W)
-            channels = (seen & walls, seen & ~walls, seen & is_target)
-        else:
-            channels = (walls, is_target)
+        seen = self._unpack(state.seen, params.view_radius, H, W)
+        channels = (seen & walls, seen & ~walls, seen & is_target)
         return {"map": jnp.stack(channels, axis=-1).astype(jnp.float32), "pose": state.pose}
 
     def reset(self, key: jax.Array, params: NavigationParams) -> tuple[dict[str, jax.Array], NavigationState]:
@@ -527,6 +542,15 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         seen = self.seen_map(state, params) if self.partial else None
         direction = tuple(int(v) for v in grid.MOVES[int(pose[0]) % grid.NUM_ORIENTATIONS]) if self.embodied else None
         return render_lib.render_grid(walls, target, (int(pose[-2]), int(pose[-1])), self.render_scale, seen=seen, direction=direction)
+
+
+def level_maps(walls: jax.Array, target: jax.Array) -> jax.Array:
+    """(N, H, W, 2) float32 fully observable maps [wall, target one-hot] of levels with
+    walls (N, H, W) and targets (N, 2) = (r, c)."""
+    _, H, W = walls.shape
+    rows = jnp.arange(H)[None, :, None] == target[:, 0, None, None]
+    cols = jnp.arange(W)[None, None, :] == target[:, 1, None, None]
+    return jnp.stack([walls, rows & cols], axis=-1).astype(jnp.float32)
 
 
 @functools.lru_cache(maxsize=8)

@@ -13,6 +13,8 @@ Every environment's tests call ``check_env(env, params)``. It asserts that
 * the same keys give the same trajectories (the vmapped ``lax.scan`` rollout, run twice);
 * where the environment declares ``observation_from_state``, ``get_obs(state, params)``
   equals the observation that ``reset`` and ``step`` return with that state;
+* where it declares ``step_uses_key = False``, ``step`` with another key gives the same
+  outputs (``envs.wrappers.AutoReset`` relies on it to give the reset the whole key);
 * optionally ``render`` gives a uint8 RGB image.
 """
 
@@ -115,6 +117,9 @@ def check_env(
     if env.observation_from_state:
         get_obs = _counted_jit(lambda state: env.get_obs(state, params), counts, "get_obs")
 
+    if not env.step_uses_key:
+        step_keyed = _counted_jit(lambda k, state, action: env.step(k, state, action, params), counts, "step_other_key")
+
     def assert_obs_of_state(obs: Any, state: Any, where: str) -> None:
         """``get_obs(state)`` is the observation returned (environments that declare it)."""
         if env.observation_from_state:
@@ -127,8 +132,13 @@ def check_env(
     info_structure = None
     episodes_ended = 0
     for t in range(num_steps):
+        before = state
         key, action, obs, state, reward, terminated, truncated, info = step(key, state)
         where = f"step {t}"
+        if not env.step_uses_key:
+            other = step_keyed(jax.random.fold_in(key, t), before, action)
+            for a, b in zip(jax.tree.leaves(other), jax.tree.leaves((obs, state, reward, terminated, truncated, info)), strict=True):
+                np.testing.assert_array_equal(a, b, err_msg=f"{where}: step_uses_key is False, but another key changed the step")
         assert action_space.contains(action), f"{where}: sampled action {action} not in {action_space}"
         _assert_in_space(obs_space, gym_obs_space, obs, f"{where} obs")
         assert_obs_of_state(obs, state, where)

@@ -98,7 +98,9 @@ class AutoReset(Wrapper):
 
     On a step with ``terminated | truncated`` the returned observation and state come from
     ``env.reset(reset_key, params)`` with a fresh key (so every episode draws its own goal
-    side / level, unlike a wrapper that restores one saved first state). The observation
+    side / level, unlike a wrapper that restores one saved first state): half of a split
+    of the step's key, or the whole key where the environment says its step does not read
+    it (``step_uses_key = False``). The observation
     the finished episode ended on goes to ``info["final_observation"]`` (on every step, so
     the info structure is fixed; it equals the returned observation when no episode
     ended): bootstrap a truncated episode from it. ``info`` itself still describes the
@@ -127,7 +129,10 @@ class AutoReset(Wrapper):
         self.lazy = bool(lazy)
 
     def step(self, key: jax.Array, state: Any, action: jax.Array, params: Any) -> StepResult:
-        step_key, reset_key = jax.random.split(key)
+        if self.env.step_uses_key:
+            step_key, reset_key = jax.random.split(key)
+        else:  # the step ignores its key, so the reset may have all of it
+            step_key = reset_key = key
         obs, next_state, reward, terminated, truncated, info = self.env.step(
             step_key, state, action, params
         )

@@ -169,6 +169,35 @@ def test_reset_draws_levels_from_the_bank_by_key(mode: str) -> None:
             np.testing.assert_array_equal(maps[i, ..., 0].astype(bool), expected & levels.walls[level[i]])
 
 
+def test_fully_observable_maps_stay_the_level_through_auto_resets() -> None:
+    """The map (one row of the params' precomputed level maps) is the level's walls and
+    target after every step of a vmapped auto-resetting rollout, where resets change the
+    level under the step's select."""
+    from envs.wrappers import AutoReset
+
+    rng = np.random.default_rng(11)
+    env = ENVS[FULLY_OBSERVABLE]
+    levels = bank(np.stack([dfs_maze(rng) for _ in range(8)]), rng)
+    params = env.make_params(levels)
+    auto = AutoReset(env)
+
+    def rollout(key):
+        _, state = auto.reset(key, params)
+
+        def one(state, k):
+            obs, state, _, terminated, truncated, _ = auto.step(k, state, jax.random.randint(k, (), 0, 9), params)
+            return state, (obs["map"], state.level, terminated | truncated)
+
+        return jax.lax.scan(one, state, jax.random.split(key, 40))[1]
+
+    maps, level, done = jax.device_get(jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.key(4), 16)))
+    assert done.sum() >= 20 and len(np.unique(level)) == 8
+    np.testing.assert_array_equal(maps[..., 0], levels.walls[level])
+    rows, cols = np.indices((SIZE, SIZE))
+    target = levels.target[level]
+    np.testing.assert_array_equal(maps[..., 1], (rows == target[..., 0, None, None]) & (cols == target[..., 1, None, None]))
+
+
 def test_draw_index_is_close_to_uniform() -> None:
     """Level draws: split keys and consecutive seeds both spread evenly over the bank."""
     n = 7

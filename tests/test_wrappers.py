@@ -216,6 +216,32 @@ def test_maze_auto_reset_never_generates_levels(monkeypatch) -> None:
     assert calls == []
 
 
+class KeyEcho(Environment):
+    """Every step ends the episode; the state is the key data its reset was given."""
+
+    def reset(self, key, params):
+        data = jax.random.key_data(key)
+        return data, data
+
+    def step(self, key, state, action, params):
+        return state, state, jnp.float32(0.0), jnp.bool_(True), jnp.bool_(False), {}
+
+
+@pytest.mark.parametrize("uses_key", [True, False])
+def test_auto_reset_splits_the_key_only_for_steps_that_use_it(uses_key: bool) -> None:
+    """A step that declares ``step_uses_key = False`` leaves the whole key to the reset;
+    otherwise the reset gets the second half of a split, so step and reset draw apart."""
+    env = KeyEcho()
+    env.step_uses_key = uses_key
+    key = jax.random.key(5)
+    _, first = env.reset(jax.random.key(0), None)
+    _, state, *_ = AutoReset(env).step(key, first, 0, None)
+    expected = jax.random.split(key)[1] if uses_key else key
+    np.testing.assert_array_equal(np.asarray(state), np.asarray(jax.random.key_data(expected)))
+    assert not np.array_equal(np.asarray(jax.random.key_data(jax.random.split(key)[1])),
+                              np.asarray(jax.random.key_data(key)))
+
+
 def test_auto_reset_resets_are_fresh_levels() -> None:
     env = AutoReset(BankEnv())
     params = env.default_params
@@ -360,3 +386,16 @@ def test_normalize_reward_is_vecnormalize_reward_scaling():
         count = total
         np.testing.assert_allclose(scaled[t], np.clip(1.0 / np.sqrt(var + 1e-8), -10, 10), rtol=1e-5)
         returns[done[t]] = 0.0
+
+
+def test_check_env_catches_a_step_that_reads_the_key_it_says_it_ignores() -> None:
+    class NoisyCorridor(Corridor):
+        step_uses_key = False  # wrongly: the reward below reads the key
+
+        def step(self, key, state, action, params):
+            obs, state, reward, terminated, truncated, info = super().step(key, state, action, params)
+            return obs, state, reward + jax.random.uniform(key), terminated, truncated, info
+
+    env = NoisyCorridor(length=3)
+    with pytest.raises(AssertionError, match="step_uses_key"):
+        check_env(env, env.default_params, num_steps=5, batch=2)
