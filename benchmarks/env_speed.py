@@ -7,6 +7,13 @@ training run uses); the program returns a checksum of every observation, so none
 step's work is dropped by XLA's dead-code elimination. Compile time is measured apart; run time is the median of
 ``repeats`` executions. steps_per_second = batch * steps / run seconds.
 
+Beside it, in the same configuration, the same program without the checksum:
+``steps_per_second_obs_dropped``. XLA then deletes the observation's construction, so this
+is the step as gymnax's and Jumanji's speed figures time it (their random-policy loops
+never read the observation; ``ecosystem.md``). The gap between the two is what building
+and reading the observation costs; a policy reads it, so ``steps_per_second`` is the figure
+to plan a training run by.
+
 MJX settings (``mjx-<task>``, envs/mjx with Gymnasium's v5 definitions) are measured the
 same way, and beside them, in the same configuration, Gymnasium's own C-MuJoCo version of
 the task (``gymnasium.make("<Task>-v5")``, one environment, float64) stepped in a plain
@@ -117,6 +124,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     env, params = make(name, **kwargs)
     env = wrap(env, auto_reset=True, episode_statistics=True)
     run = ctx.run_seeds(make_rollout(env, params, batch, steps), cfg.seeds, repeats=repeats)
+    dropped = ctx.run_seeds(make_rollout(env, params, batch, steps, consume_obs=False), cfg.seeds, repeats=repeats)
     n_seeds = len(cfg.seeds)
     sps = batch * steps * n_seeds / run.run_seconds
     metrics = [
@@ -124,6 +132,8 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
             "steps_per_second": sps,
             "episodes_per_second": float(run.outputs["episodes"][i]) / run.run_seconds * n_seeds,
             "compile_seconds": run.compile_seconds,
+            "steps_per_second_obs_dropped": batch * steps * n_seeds / dropped.run_seconds,
+            "compile_seconds_obs_dropped": dropped.compile_seconds,
         }
         for i in range(n_seeds)
     ]
@@ -168,6 +178,21 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             cells.append("-" if r is None else
                          f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    if any("steps_per_second_obs_dropped" in r["metrics"] for r in records):
+        lines += [
+            "",
+            "The same steps with the observation dropped (XLA deletes its construction; how gymnax",
+            "and Jumanji time their steps), same run; the first table is the one to plan by.",
+            "",
+            "| environment | " + " | ".join(f"batch {b}" for b in batches) + " |",
+            "|---|" + "---|" * len(batches),
+        ]
+        for s in settings:
+            cells = []
+            for b in batches:
+                m = cell[(s, b)]["metrics"] if (s, b) in cell else {}
+                cells.append(_si(m["steps_per_second_obs_dropped"]) if "steps_per_second_obs_dropped" in m else "-")
+            lines.append(f"| {s} | " + " | ".join(cells) + " |")
     mjx = [s for s in settings if s.startswith("mjx-")]
     if mjx:
         lines += [
