@@ -111,12 +111,24 @@ def gymnasium_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
     return steps / seconds
 
 
+def options_for(cfg: Configuration) -> dict[str, Any]:
+    """The preset options with the setting's sub-table (``[presets.P.options.<setting>]``)
+    applied over them."""
+    merged = {k: v for k, v in cfg.options.items() if not isinstance(v, dict)}
+    for k, v in cfg.options.items():
+        if isinstance(v, dict) and k not in SETTINGS:
+            raise ConfigError(f"env-speed: option table [{k}] must be named after a setting ({', '.join(SETTINGS)})")
+    merged.update(cfg.options.get(cfg.setting, {}))
+    return merged
+
+
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     from envs.registry import make
     from envs.wrappers import wrap
 
-    steps = int(cfg.options.get("steps", 200))
-    repeats = int(cfg.options.get("repeats", 3))
+    options = options_for(cfg)
+    steps = int(options.get("steps", 200))
+    repeats = int(options.get("repeats", 3))
     if steps < 1 or repeats < 1:
         raise ConfigError(f"env-speed options: steps and repeats must be >= 1, got {steps}, {repeats}")
     batch = batch_size(cfg.variant)
@@ -138,7 +150,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         for i in range(n_seeds)
     ]
     if cfg.setting.startswith("mjx-"):
-        gym_steps = int(cfg.options.get("gym_steps", 2000))
+        gym_steps = int(options.get("gym_steps", 2000))
         if gym_steps < 1:
             raise ConfigError(f"env-speed options: gym_steps must be >= 1, got {gym_steps}")
         gym_sps = gymnasium_steps_per_second(name, gym_steps)
