@@ -128,10 +128,35 @@ def _windows(xp: jax.Array, spec: Spec) -> list[jax.Array]:
     return [xp[..., i : i + H, j : j + W, :] for i in range(kh) for j in range(kw)]
 
 
+def _shared_3d(prm: Params, spec: Spec, ndim: int, rank: int) -> bool:
+    """Dense motion with orientations, one kernel for the whole batch, and an unstacked
+    array of rank ``rank``: the case the matrix-product forms below cover."""
+    return spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1 and ndim == rank
+
+
+def _neighbours_matmul(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
+    """All N_a, (A, O, H, W, B), zero rows without successor, as one matrix product
+    (A * O, O' * D) x (O' * D, H * W * B) over the stacked shifted maps of a padded V
+    (O', H + 2 ph, W + 2 pw, B); 3D, shared kernels (``_shared_3d``)."""
+    A, O, P = spec.num_actions, spec.orientations, spec.sources
+    win = _windows(xp, spec)
+    m = (prm.motion[..., 0] * _successor_mask(spec, xp.dtype)[..., 0]).reshape(A * O, P * len(win))
+    S = jnp.stack(win, axis=1).reshape(P * len(win), -1)
+    return (m @ S).reshape(spec.map_shape)
+
+
 def _neighbours(xp: jax.Array, prm: Params, spec: Spec) -> list[Optional[jax.Array]]:
-    """[N_a for a in actions] from a padded V (each (..., O, H, W, B); None = no successor)."""
+    """[N_a for a in actions] from a padded V (each (..., O, H, W, B); None = no successor).
+
+    3D with shared kernels: ``_neighbours_matmul``. Its elementwise form is A * O' * D
+    multiply-adds written out (2880 for VIN's 40 channels over 8 orientations): embodied
+    VIN's gradient compiled in 33 s instead of 14 and ran 1.5 times slower (batch 32,
+    15x15, K = 20, 10 channels); embodied CALVIN's likewise (16 s against 7, 1.6 times)."""
     H, W = spec.height, spec.width
     out: list[Optional[jax.Array]] = []
+    if _shared_3d(prm, spec, xp.ndim, 4):
+        N = _neighbours_matmul(xp, prm, spec)
+        return [N[a] if spec.has_successor(a) else None for a in range(spec.num_actions)]
     if spec.kind == "dense":
         win = _windows(xp, spec)
         m = prm.motion
@@ -263,12 +288,8 @@ def _neighbours_stacked(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
 
     3D with shared kernels: one matrix product (A * O, O' * D) x (O' * D, H * W * B) over the
     stacked shifted maps (XLA does not vectorise the 3D elementwise form of this update)."""
-    if spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1 and xp.ndim == 4:
-        A, O, P = spec.num_actions, spec.orientations, spec.sources
-        win = _windows(xp, spec)
-        m = (prm.motion[..., 0] * _successor_mask(spec, xp.dtype)[..., 0]).reshape(A * O, P * len(win))
-        S = jnp.stack(win, axis=1).reshape(P * len(win), -1)
-        return (m @ S).reshape(spec.map_shape)
+    if _shared_3d(prm, spec, xp.ndim, 4):
+        return _neighbours_matmul(xp, prm, spec)
     if spec.kind == "dense":
         win = _windows(xp, spec)
         m = prm.motion * _successor_mask(spec, xp.dtype)
@@ -283,10 +304,24 @@ def _neighbours_stacked(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
 
 
 def _transpose_neighbours(gN: jax.Array, prm: Params, spec: Spec) -> jax.Array:
-    """dV(o', s') = sum_{a, o, d} P(o', d | a, o) gN(a, o, s' - d); gN: (A, O, H, W, B)."""
+    """dV(o', s') = sum_{a, o, d} P(o', d | a, o) gN(a, o, s' - d); gN: (A, O, H, W, B).
+
+    3D with shared kernels, as in ``_neighbours``: G_d(o') = sum_{a, o} P(o', d | a, o) gN(a, o)
+    as one matrix product (O' * D, A * O) x (A * O, H * W * B), then D shifted sums."""
     H, W = spec.height, spec.width
     kh, kw = spec.kernel
     ph, pw = spec.pad
+    if _shared_3d(prm, spec, gN.ndim, 5):
+        A, O, P, D = spec.num_actions, spec.orientations, spec.sources, kh * kw
+        m = (prm.motion[..., 0] * _successor_mask(spec, gN.dtype)[..., 0]).reshape(A * O, P * D)
+        Gp = _pad_hw((m.T @ gN.reshape(A * O, -1)).reshape((P, D) + gN.shape[2:]), ph, pw)
+        out = None
+        for d in range(D):
+            i, j = divmod(d, kw)
+            ii, jj = kh - 1 - i, kw - 1 - j
+            t = Gp[:, d, ii : ii + H, jj : jj + W, :]
+            out = t if out is None else out + t
+        return out
     gNp = _pad_hw(gN, ph, pw)
     if spec.kind == "dense":
         m = prm.motion
