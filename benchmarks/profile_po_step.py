@@ -9,7 +9,9 @@ and a per-env key (``jax.random.split(k, batch)``) per step. Each piece calls th
 environment's own functions (``envs.navigation.NavigationEnv`` methods, ``envs.visibility``,
 ``envs.wrappers``); nothing of the environment is reimplemented. Pieces:
 
-- ``key_split``: the per-env ``jax.random.split`` that ``AutoReset.step`` does;
+- ``key_split``: a per-env ``jax.random.split``, which ``AutoReset.step`` does for
+  environments whose step reads its key (the maze envs declare ``step_uses_key = False``,
+  so it skips it for them);
 - ``harness``: the scan, the key splits and the action draw only (the floor every other
   piece includes);
 - ``full_po`` / ``full_fo``: env-speed's harness (observation dropped) on
@@ -105,7 +107,7 @@ PIECES: dict[str, str] = {
     "move": "_is_legal (the move's legality)",
     "loop_check": "loop detection bookkeeping of the profiled loop rule (alone)",
     "observation_po": "get_obs (unpack seen rows to (H,W,3) float map), consumed",
-    "key_split": "per-env jax.random.split(key) as AutoReset does it, consumed",
+    "key_split": "per-env jax.random.split(key), consumed (AutoReset skips it for the maze envs)",
     "harness": "scan + key splits + action draw only",
     "full_fo": "FO step + AutoReset + EpisodeStatistics (env-speed harness, obs dropped)",
     "full_fo_obs": "same, observation consumed",
@@ -238,7 +240,7 @@ def build_pieces(batch: int, steps: int, loop_rule: str = "repeat") -> dict[str,
         return state, obs["map"].sum() + obs["pose"].sum()
 
     def split_piece(acc, key, action):
-        step_key, reset_key = jax.random.split(key)  # AutoReset.step's first line
+        step_key, reset_key = jax.random.split(key)  # AutoReset.step's, where the step reads its key
         d = jax.random.key_data(step_key).sum() + jax.random.key_data(reset_key).sum()
         return acc + action, d.astype(jnp.int32)
 
@@ -372,15 +374,16 @@ def conclusion(results: dict[str, dict[str, dict[str, Any]]], big: int) -> list[
         f"{full / per['full_fo']:.2f}x the FO step ({per['full_fo'] * 1e3:.3f} ms)."
     )
     reset_net, split_net = per["reset_po"] - h, per["key_split"] - h
-    rest = per["autoreset_po"] - per["step_po"] - reset_net - split_net
+    rest = per["autoreset_po"] - per["step_po"] - reset_net
     lines.append(
         f"Harness floor (scan, key splits, action draw): {share(h)}. "
         f"Unwrapped PO step: {share(per['step_po'])}; PO step + AutoReset only: {share(per['autoreset_po'])}; "
         f"PO step + EpisodeStatistics only: {share(per['stats_po'])} (the stats layer is a few adds and selects). "
         f"AutoReset adds {share(per['autoreset_po'] - per['step_po'])} over the bare step: the reset it "
-        f"computes on every step (lazy=False) costs {share(reset_net)} alone, its per-env key split "
-        f"{share(split_net)} (threefry per env, the cost draw_index avoids in reset), and the remaining "
-        f"{share(rest)} is the tree_select of the states and the composition in one program."
+        f"computes on every step (lazy=False) costs {share(reset_net)} alone, and the remaining "
+        f"{share(rest)} is the tree_select of the states and the composition in one program. It splits no "
+        f"key (the maze step declares step_uses_key = False); a per-env split would add about "
+        f"{share(split_net)} (threefry per env, the cost draw_index avoids in reset)."
     )
     lines.append(
         f"Inside the bare step: with only the new state kept (a digest of every field) it costs "
