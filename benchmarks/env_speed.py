@@ -180,31 +180,26 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         "Environment steps per second, k = 1e3, M = 1e6 (compile seconds in brackets), one run",
         "of the CLI on the device in results.json; run time is the median of the preset's repeats.",
         "",
-        "| environment | " + " | ".join(f"batch {b}" for b in batches) + " |",
-        "|---|" + "---|" * len(batches),
     ]
-    for s in settings:
-        cells = []
-        for b in batches:
-            r = cell.get((s, b))
-            cells.append("-" if r is None else
-                         f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
-        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+
+    def grid(text: Any) -> list[str]:
+        """Environments x batch sizes, each cell ``text(record)`` ("-" without a record or text)."""
+        rows = ["| environment | " + " | ".join(f"batch {b}" for b in batches) + " |", "|---|" + "---|" * len(batches)]
+        for s in settings:
+            cells = [text(cell[(s, b)]) if (s, b) in cell else None for b in batches]
+            rows.append(f"| {s} | " + " | ".join("-" if c is None else c for c in cells) + " |")
+        return rows
+
+    lines += grid(lambda r: f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
     if any("steps_per_second_obs_dropped" in r["metrics"] for r in records):
         lines += [
             "",
             "The same steps with the observation dropped (XLA deletes its construction; how gymnax",
             "and Jumanji time their steps), same run; the first table is the one to plan by.",
             "",
-            "| environment | " + " | ".join(f"batch {b}" for b in batches) + " |",
-            "|---|" + "---|" * len(batches),
         ]
-        for s in settings:
-            cells = []
-            for b in batches:
-                m = cell[(s, b)]["metrics"] if (s, b) in cell else {}
-                cells.append(_si(m["steps_per_second_obs_dropped"]) if "steps_per_second_obs_dropped" in m else "-")
-            lines.append(f"| {s} | " + " | ".join(cells) + " |")
+        lines += grid(lambda r: _si(r["metrics"]["steps_per_second_obs_dropped"])
+                      if "steps_per_second_obs_dropped" in r["metrics"] else None)
     mjx = [s for s in settings if s.startswith("mjx-")]
     if mjx:
         lines += [
