@@ -67,6 +67,15 @@ class Environment(Generic[TState, TParams]):
     #: splitting it (a threefry evaluation per environment and step). Wrappers inherit True.
     step_uses_key: bool = True
 
+    def reset_reusing(self, key: jax.Array, state: TState, params: TParams) -> tuple[PyTree, TState]:
+        """``reset(key, params)``, allowed to hand back buffers of ``state`` (a finished
+        episode's) that the new episode never reads, so that ``envs.wrappers.AutoReset``
+        selecting between the reset and the stepped state leaves them in place instead of
+        rewriting them. Everything it returns must behave as ``reset``'s does: the same
+        observations, rewards and episode ends from here on (``envs.testing.check_env``
+        compares them). Default: ``reset``."""
+        return self.reset(key, params)
+
     def get_obs(self, state: TState, params: TParams) -> PyTree:
         """The observation of ``state``, where ``observation_from_state`` is True."""
         raise NotImplementedError

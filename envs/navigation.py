@@ -47,7 +47,9 @@ Speed: the wall map is also kept bit-packed (one uint32 per padded row, so W + 2
 words, the view five, and everything else is elementwise on a few words per env. The fully
 observable map of each level is built once in the params (``maps``), so an observation is
 one row copy, and the step declares that it ignores its key (``step_uses_key = False``), so
-auto-reset skips a key split per env and step.
+auto-reset skips a key split per env and step. An auto-reset keeps the "repeat" rule's
+buffers (``reset_reusing``, ``repeat_restart``) instead of selecting fresh ones, which
+rewrote about 430 bytes per env and step.
 """
 
 from __future__ import annotations
@@ -125,11 +127,11 @@ def _bit(word: jax.Array, index: jax.Array) -> jax.Array:
 
 
 def repeat_sizes(max_steps: int, poses: int) -> tuple[int, Any, Any, Any]:
-    """Buffer length M + 1 and dtypes (poses, runs, times) of the "repeat" rule's state.
+    """Buffer length M and dtypes (poses, runs, times) of the "repeat" rule's state.
 
     A loop needs 2 r <= n + 1 <= max_steps + 1, so only distances r <= M = (max_steps + 1) // 2
     matter (M >= REPEAT_OFFSET so that p_{n - offset} is always in the buffer). Poses are
-    stored as uint8 when they fit (sentinel ``poses``: no pose yet), else int16; run counters
+    stored as uint8 when they fit (``repeat_start`` fills the buffer with ``poses``), else int16; run counters
     saturate at M; times are uint8 / int16 / int32 with the dtype's maximum meaning "never"."""
     M = max((max_steps + 1) // 2, REPEAT_OFFSET)
     pose_dtype = jnp.uint8 if poses < 255 else jnp.int16
@@ -142,11 +144,25 @@ def repeat_sizes(max_steps: int, poses: int) -> tuple[int, Any, Any, Any]:
 class RepeatState:
     """The "repeat" loop rule's state after the path p_0..p_n (``repeat_start``, ``repeat_step``).
 
-    recent: (M + 1,) p_{n-j} at j (``poses`` before the path's start), newest first;
-    runs: (M + 1,) runs[r] = min(M, number of consecutive j >= 0 with p_{n-j} = p_{n-r-j}),
-    i.e. the Z-function of the reversed path, capped; latest: (poses,) for each pose the
-    latest t <= n - offset with p_t = pose (dtype max: none), or None (``repeat_start``)."""
+    head: p_n; recent: (M,) p_{n-j} at index j - 1 (j = 1..M), newest first; runs: (M,)
+    runs[j - 1] = min(M, number of consecutive i >= 0 with p_{n-i} = p_{n-j-i}), i.e. the
+    Z-function of the reversed path, capped; latest: (poses,) for each pose the latest
+    t <= n - offset with p_t = pose (dtype max: none), or None (``repeat_start``).
 
+    Entries the path has not reached (``recent`` at j > n, ``latest`` of a pose not yet
+    seen offset steps back) may hold anything (``repeat_start`` fills them, ``repeat_restart``
+    keeps an old path's), so an auto-reset need not rewrite them; ``repeat_step`` gives the
+    same flags either way:
+    a stale pose at j > n can only be the nearest match r if no p_{n-j} with j <= n is,
+    and then 2 r <= n + 1 fails; it can raise runs[j] only along an unbroken run that
+    already compares all of the path back to p_0, n - j + 1 >= j poses when 2 j <= n + 1,
+    so runs[j] >= j holds anyway; a stale time in ``latest`` is taken only at distances
+    r >= offset, where p_{n-r} = p_n would have rewritten it, so runs[r] = 0 < r. (While
+    n < offset the step writes latest[``recent``[offset - 1]] = n - offset: the sentinel
+    ``poses`` is dropped, a stale pose gets a negative time, which gives r > n, or, wrapped
+    to uint8, r < 0 or "never".)"""
+
+    head: jax.Array
     recent: jax.Array
     runs: jax.Array
     latest: Optional[jax.Array] = None
@@ -156,16 +172,23 @@ def repeat_start(index: jax.Array, max_steps: int, poses: int, table: Optional[b
     """The state of the path p_0 = ``index`` (a pose index in [0, poses)).
 
     ``table``: keep ``latest`` (one time per pose) to find r with a gather, or find r with a
-    min over ``recent``. Default: the table when poses <= 4 (M + 1), where its bytes (which
-    an auto-reset select rewrites every step) cost less than the min (the 2D 15x15 mazes;
-    the embodied mazes' 8 x 225 poses take the min)."""
+    min over ``recent``. Default: the table when poses <= 4 (M + 1) (the 2D 15x15 mazes; the
+    embodied mazes' 8 x 225 poses take the min)."""
     M, pose_dtype, run_dtype, time_dtype = repeat_sizes(max_steps, poses)
-    recent = jnp.full((M + 1,), poses, pose_dtype).at[0].set(jnp.asarray(index).astype(pose_dtype))
+    head = jnp.asarray(index).astype(pose_dtype)
     never = jnp.iinfo(time_dtype).max
     if table is None:
         table = poses <= 4 * (M + 1)
     latest = jnp.full((poses,), never, time_dtype) if table else None
-    return RepeatState(recent, jnp.zeros((M + 1,), run_dtype), latest)
+    return RepeatState(head, jnp.full((M,), poses, pose_dtype), jnp.zeros((M,), run_dtype), latest)
+
+
+def repeat_restart(state: RepeatState, index: jax.Array) -> RepeatState:
+    """The state of the path p_0 = ``index``, reusing ``state``'s buffers: ``repeat_step``
+    then gives what it gives after ``repeat_start(index, ...)`` of the same sizes, since it
+    reads no entry the new path has not written (``RepeatState``). An auto-reset that keeps
+    the buffers skips rewriting them (``NavigationEnv.reset_reusing``)."""
+    return state.replace(head=jnp.asarray(index).astype(state.head.dtype))
 
 
 def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) -> tuple[RepeatState, jax.Array]:
@@ -177,29 +200,31 @@ def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int 
     (latest is updated with p_{n-offset}, read off ``recent``; without the table, a min over
     ``recent``), and the last condition is runs[r] >= r, where runs is the Z-function of the
     reversed path, which a new pose updates elementwise: runs'[r] = runs[r] + 1 if
-    p_n = p_{n-r} else 0. (A buffer of the path indexed by time, searched and shifted each
-    step, did the same with two reductions and a dynamic slice; it made the fully observable
-    env's auto-reset step about 1.5 times slower.)
+    p_n = p_{n-r} else 0. (A
+    buffer of the path indexed by time, searched and shifted each step, did the same with two
+    reductions and a dynamic slice; it made the fully observable env's auto-reset step about
+    1.5 times slower.)
     """
-    M = state.runs.shape[0] - 1
+    M = state.runs.shape[0]
     n = jnp.asarray(n, jnp.int32)
     p = jnp.asarray(index).astype(state.recent.dtype)
-    recent = jnp.concatenate([p[None], state.recent[:-1]])
-    distance = jnp.arange(M + 1)
-    match = (recent == p) & (distance >= 1)
+    recent = jnp.concatenate([state.head[None], state.recent[:-1]])  # p_{n-j} at j - 1
+    distance = jnp.arange(1, M + 1)
+    match = recent == p
     runs = jnp.where(match, jnp.minimum(state.runs, M - 1) + 1, 0).astype(state.runs.dtype)
     if state.latest is None:  # the nearest earlier p_n at distance >= offset: a min over the buffer
         r = jnp.min(jnp.where(match & (distance >= offset), distance, M + 1))
         found = r <= M
         latest = None
     else:
-        lagged = recent[offset].astype(jnp.int32)  # p_{n - offset}, or ``poses`` while n < offset
+        lagged = recent[offset - 1].astype(jnp.int32)  # p_{n - offset} (n < offset: see RepeatState)
         latest = state.latest.at[lagged].set(jnp.asarray(n - offset).astype(state.latest.dtype), mode="drop")
         last = latest[jnp.asarray(index, jnp.int32)].astype(jnp.int32)
-        found = last != jnp.iinfo(state.latest.dtype).max
         r = n - last
-    periodic = runs[jnp.clip(r, 0, M)].astype(jnp.int32) >= r
-    return RepeatState(recent, runs, latest), (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
+        found = (last != jnp.iinfo(state.latest.dtype).max) & (r >= offset)
+    periodic = runs[jnp.clip(r - 1, 0, M - 1)].astype(jnp.int32) >= r
+    new_state = RepeatState(p, recent, runs, latest)
+    return new_state, (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
 
 
 @struct.dataclass(kw_only=True)
@@ -456,6 +481,17 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         state = NavigationState(level=level, pose=pose, time=jnp.zeros((), jnp.int32), visited=visited, repeat=repeat,
                                 seen=seen)
         return self.get_obs(state, params), state
+
+    def reset_reusing(
+        self, key: jax.Array, state: NavigationState, params: NavigationParams
+    ) -> tuple[dict[str, jax.Array], NavigationState]:
+        """``reset(key, params)``, but the "repeat" rule's buffers are ``state``'s
+        (``repeat_restart``): the new episode never reads what they hold, so the episode is
+        the same, and ``envs.wrappers.AutoReset`` need not select (rewrite) them each step."""
+        obs, fresh = self.reset(key, params)
+        if fresh.repeat is None:
+            return obs, fresh
+        return obs, fresh.replace(repeat=repeat_restart(state.repeat, fresh.repeat.head))
 
     def step(
         self, key: jax.Array, state: NavigationState, action: jax.Array, params: NavigationParams

@@ -15,6 +15,9 @@ Every environment's tests call ``check_env(env, params)``. It asserts that
   equals the observation that ``reset`` and ``step`` return with that state;
 * where it declares ``step_uses_key = False``, ``step`` with another key gives the same
   outputs (``envs.wrappers.AutoReset`` relies on it to give the reset the whole key);
+* where it overrides ``reset_reusing``, the auto-reset rollout (which resets through it)
+  gives the same trajectories as ``AutoReset(env, lazy=True)``, which resets through
+  ``reset``;
 * optionally ``render`` gives a uint8 RGB image.
 """
 
@@ -156,9 +159,7 @@ def check_env(
             assert_obs_of_state(obs, state, f"{where} reset")
 
     # ---- a batch: a lax.scan rollout with auto-reset, vmapped over keys, jitted once
-    auto = AutoReset(env)
-
-    def rollout(rollout_key: jax.Array) -> Any:
+    def rollout(rollout_key: jax.Array, auto: AutoReset) -> Any:
         reset_key, scan_key = jax.random.split(rollout_key)
         first_obs, first_state = auto.reset(reset_key, params)
 
@@ -171,8 +172,9 @@ def check_env(
         last_state, outputs = jax.lax.scan(one_step, first_state, jax.random.split(scan_key, num_steps))
         return first_obs, last_state, outputs
 
-    def batch_rollout_from_key(batch_key: jax.Array) -> Any:
-        return jax.vmap(rollout)(jax.random.split(batch_key, batch))
+    def batch_rollout_from_key(batch_key: jax.Array, lazy: bool = False) -> Any:
+        auto = AutoReset(env, lazy=lazy)
+        return jax.vmap(lambda k: rollout(k, auto))(jax.random.split(batch_key, batch))
 
     batch_rollout = _counted_jit(batch_rollout_from_key, counts, "batch_rollout")
     first_obs, last_state, outputs = jax.device_get(batch_rollout(key))
@@ -185,6 +187,12 @@ def check_env(
             assert action_space.contains(_unbatch(_unbatch(actions, i), t)), f"batch action [{i}, {t}]"
             _assert_in_space(obs_space, gym_obs_space, _unbatch(_unbatch(step_obs, i), t), f"batch obs[{i}, {t}]")
     batch_episodes_ended = int(np.sum(terminated | truncated))
+
+    # ---- a reset that keeps buffers of the finished episode behaves as a fresh one
+    if type(env).reset_reusing is not Environment.reset_reusing:
+        fresh = jax.device_get(jax.jit(lambda k: batch_rollout_from_key(k, lazy=True))(key))
+        for a, b in zip(jax.tree.leaves((first_obs, outputs)), jax.tree.leaves((fresh[0], fresh[2])), strict=True):
+            np.testing.assert_array_equal(a, b, err_msg="reset_reusing: the auto-reset rollout differs from one through reset")
 
     # ---- determinism: the same keys give the same trajectories (no recompilation either)
     again = jax.device_get(batch_rollout(key))

@@ -112,7 +112,9 @@ class AutoReset(Wrapper):
 
     * ``lazy=False`` (default): compute the reset on every step and select it with
       ``jnp.where``. Branch-free; the right choice under ``jax.vmap``, where a
-      ``lax.cond`` lowers to the same select anyway.
+      ``lax.cond`` lowers to the same select anyway. The reset is
+      ``env.reset_reusing(key, stepped_state, params)``: buffers it hands back from the
+      stepped state are left in place by the select (XLA folds ``where(p, x, x)`` to x).
     * ``lazy=True``: compute the reset inside ``lax.cond(any(done), ...)``, which skips it
       on steps where no episode ends when the predicate is not batched (one environment
       under jit, or this wrapper outside an already-batched env). Results are identical.
@@ -144,12 +146,12 @@ class AutoReset(Wrapper):
                 lambda: (obs, next_state),
             )
         elif self.env.observation_from_state:
-            _, reset_state = self.env.reset(reset_key, params)
+            _, reset_state = self.env.reset_reusing(reset_key, next_state, params)
             state = tree_select(done, reset_state, next_state)
             info = {**info, "final_observation": obs}
             return self.env.get_obs(state, params), state, reward, terminated, truncated, info
         else:
-            reset_obs, reset_state = self.env.reset(reset_key, params)
+            reset_obs, reset_state = self.env.reset_reusing(reset_key, next_state, params)
         info = {**info, "final_observation": obs}
         return (
             tree_select(done, reset_obs, obs),

@@ -401,6 +401,83 @@ def test_repeat_step_matches_the_reference_check_on_random_paths(table: bool, ma
     np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.parametrize("table", [True, False])
+@pytest.mark.parametrize("max_steps, poses", [(60, 12), (300, 3000)])
+def test_repeat_restart_ignores_what_the_old_path_left_in_the_buffers(table: bool, max_steps: int, poses: int) -> None:
+    """A path restarted on an old path's buffers (``repeat_restart``, as auto-reset does)
+    gives check_repeat's flags on every prefix of the new path, as a fresh start does; the
+    old paths loop over the same few poses, so stale poses, runs and times are everywhere."""
+    rng = np.random.default_rng(7 * max_steps + table)
+    old, new = (_looping_sequences(rng, 100, max_steps + 1, poses) for _ in range(2))
+    lengths = rng.integers(0, max_steps + 1, 100)  # how far the old path got before its reset
+
+    def flags(old_path: jax.Array, length: jax.Array, path: jax.Array) -> jax.Array:
+        state = nav.repeat_start(old_path[0], max_steps, poses, table=table)
+        old_step = lambda s, n: (jax.tree.map(lambda a, b: jnp.where(n <= length, a, b), nav.repeat_step(s, old_path[n], n)[0], s), None)
+        state = jax.lax.scan(old_step, state, jnp.arange(1, max_steps + 1))[0]
+        state = nav.repeat_restart(state, path[0])
+        step = lambda s, n: nav.repeat_step(s, path[n], n)
+        return jax.lax.scan(step, state, jnp.arange(1, max_steps + 1))[1]
+
+    got = np.asarray(jax.jit(jax.vmap(flags))(jnp.asarray(old), jnp.asarray(lengths), jnp.asarray(new)))
+    expected = np.array([[reference_check_repeat(list(p[: n + 1])) for n in range(1, max_steps + 1)] for p in new])
+    assert expected.sum() > 20
+    np.testing.assert_array_equal(got, expected)
+
+
+def _sticky_legal_action(env: NavigationEnv, params, state, previous: jax.Array, key: jax.Array) -> jax.Array:
+    """A random legal, non-done action (jittable); with probability 0.75 the one that undoes
+    the previous move (2D) or repeats the previous turn (embodied), where legal, so that
+    the "repeat" rule's cycles happen."""
+    k_pick, k_stick = jax.random.split(key)
+    if env.embodied:
+        actions = jnp.array([grid.EMBODIED_FORWARD, grid.EMBODIED_TURN_RIGHT, grid.EMBODIED_TURN_LEFT])
+        forward = grid.embodied_translation(state.pose[0], jnp.int32(grid.EMBODIED_FORWARD))
+        legal = jnp.array([env._is_legal(params, state.level, state.pose[-2:], forward), True, True])
+        back = previous
+    else:
+        actions = jnp.arange(grid.NUM_MOVES)
+        legal = jax.vmap(lambda d: env._is_legal(params, state.level, state.pose, d))(jnp.asarray(grid.MOVES)[:grid.NUM_MOVES])
+        back = (previous + 4) % grid.NUM_MOVES
+    pick = actions[jnp.argmax(jnp.where(legal, jax.random.uniform(k_pick, legal.shape), -1.0))]
+    back_legal = jnp.any((actions == back) & legal)
+    return jnp.where(back_legal & (jax.random.uniform(k_stick) < 0.75), back, pick).astype(jnp.int32)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_auto_reset_keeping_the_repeat_buffers_gives_the_fresh_resets_episodes(mode: str) -> None:
+    """``AutoReset`` resets through ``reset_reusing`` (the finished episode's "repeat"
+    buffers stay); its lazy form resets through ``reset`` (fresh buffers). Long vmapped
+    rollouts of a legal, mostly back-and-forth policy (so that episodes loop, and run long
+    on stale buffers) give the same observations, rewards, ends and failure codes."""
+    from envs.wrappers import AutoReset
+
+    rng = np.random.default_rng(5)
+    env = ENVS[mode]
+    levels = bank(np.stack([dfs_maze(rng) for _ in range(8)]), rng, embodied=mode == EMBODIED)
+    params = env.make_params(levels, max_steps=40)
+    assert (params.loop_rule, params.loop_detection) == ("repeat", True)
+
+    def rollout(auto, key):
+        _, state = auto.reset(key, params)
+
+        def one(carry, k):
+            state, previous = carry
+            action = _sticky_legal_action(env, params, state, previous, k)
+            obs, state, reward, terminated, truncated, info = auto.step(k, state, action, params)
+            return (state, action), (obs, reward, terminated, truncated, info["failure"])
+
+        return jax.lax.scan(one, (state, jnp.int32(0)), jax.random.split(key, 400))[1]
+
+    keys = jax.random.split(jax.random.key(2), 16)
+    kept, fresh = (jax.device_get(jax.jit(jax.vmap(lambda k, a=auto: rollout(a, k)))(keys))
+                   for auto in (AutoReset(env), AutoReset(env, lazy=True)))
+    failure = kept[-1]
+    assert (failure == nav.FAILURE_LOOP).sum() >= 30 and (failure == nav.FAILURE_TIME_LIMIT).sum() >= 10
+    for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_repeat_rule_is_the_default(mode: str) -> None:
     params = one_level(ENVS[mode], corridor(), (2, 1, 1) if mode == EMBODIED else (1, 1), (1, 7))

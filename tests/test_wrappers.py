@@ -399,3 +399,21 @@ def test_check_env_catches_a_step_that_reads_the_key_it_says_it_ignores() -> Non
     env = NoisyCorridor(length=3)
     with pytest.raises(AssertionError, match="step_uses_key"):
         check_env(env, env.default_params, num_steps=5, batch=2)
+
+
+def test_check_env_catches_a_reset_reusing_that_keeps_what_the_episode_reads() -> None:
+    class StickyCorridor(Corridor):
+        def reset_reusing(self, key, state, params):  # wrongly keeps the goal side
+            obs, fresh = self.reset(key, params)
+            fresh = fresh.replace(goal_up=state.goal_up)
+            return self.get_obs(fresh, params), fresh
+
+    env = StickyCorridor(length=2)
+    with pytest.raises(AssertionError, match="reset_reusing"):
+        check_env(env, env.default_params, num_steps=24, batch=4)
+
+    class HonestCorridor(Corridor):
+        def reset_reusing(self, key, state, params):
+            return self.reset(key, params)
+
+    check_env(HonestCorridor(length=2), HonestCorridor(length=2).default_params, num_steps=24, batch=4)
