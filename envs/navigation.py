@@ -185,8 +185,8 @@ def repeat_start(index: jax.Array, max_steps: int, poses: int, table: Optional[b
 
 def repeat_restart(state: RepeatState, index: jax.Array) -> RepeatState:
     """The state of the path p_0 = ``index``, reusing ``state``'s buffers: ``repeat_step``
-    then gives what it gives after ``repeat_start(index, ...)`` of the same sizes, since it
-    reads no entry the new path has not written (``RepeatState``). An auto-reset that keeps
+    then gives what it gives after ``repeat_start(index, ...)`` of the same sizes, since
+    what the old path left in them cannot change a flag (``RepeatState``). An auto-reset that keeps
     the buffers skips rewriting them (``NavigationEnv.reset_reusing``)."""
     return state.replace(head=jnp.asarray(index).astype(state.head.dtype))
 
@@ -200,10 +200,9 @@ def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int 
     (latest is updated with p_{n-offset}, read off ``recent``; without the table, a min over
     ``recent``), and the last condition is runs[r] >= r, where runs is the Z-function of the
     reversed path, which a new pose updates elementwise: runs'[r] = runs[r] + 1 if
-    p_n = p_{n-r} else 0. (A
-    buffer of the path indexed by time, searched and shifted each step, did the same with two
-    reductions and a dynamic slice; it made the fully observable env's auto-reset step about
-    1.5 times slower.)
+    p_n = p_{n-r} else 0. (A buffer of the path indexed by time, searched and shifted each
+    step, did the same with two reductions and a dynamic slice; it made the fully observable
+    env's auto-reset step about 1.5 times slower.)
     """
     M = state.runs.shape[0]
     n = jnp.asarray(n, jnp.int32)
