@@ -69,7 +69,7 @@ class Environment(Generic[TState, TParams]):
 
     def reset_reusing(self, key: jax.Array, state: TState, params: TParams) -> tuple[PyTree, TState]:
         """``reset(key, params)``, allowed to hand back buffers of ``state`` (a finished
-        episode's) that the new episode never reads, so that ``envs.wrappers.AutoReset``
+        episode's) whose contents cannot change the new episode, so that ``envs.wrappers.AutoReset``
         selecting between the reset and the stepped state leaves them in place instead of
         rewriting them. Everything it returns must behave as ``reset``'s does: the same
         observations, rewards and episode ends from here on (``envs.testing.check_env``

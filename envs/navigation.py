@@ -208,10 +208,10 @@ def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int 
     n = jnp.asarray(n, jnp.int32)
     p = jnp.asarray(index).astype(state.recent.dtype)
     recent = jnp.concatenate([state.head[None], state.recent[:-1]])  # p_{n-j} at j - 1
-    distance = jnp.arange(1, M + 1)
     match = recent == p
     runs = jnp.where(match, jnp.minimum(state.runs, M - 1) + 1, 0).astype(state.runs.dtype)
     if state.latest is None:  # the nearest earlier p_n at distance >= offset: a min over the buffer
+        distance = jnp.arange(1, M + 1)
         r = jnp.min(jnp.where(match & (distance >= offset), distance, M + 1))
         found = r <= M
         latest = None
@@ -222,8 +222,7 @@ def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int 
         r = n - last
         found = (last != jnp.iinfo(state.latest.dtype).max) & (r >= offset)
     periodic = runs[jnp.clip(r - 1, 0, M - 1)].astype(jnp.int32) >= r
-    new_state = RepeatState(p, recent, runs, latest)
-    return new_state, (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
+    return RepeatState(p, recent, runs, latest), (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
 
 
 @struct.dataclass(kw_only=True)
@@ -485,8 +484,9 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         self, key: jax.Array, state: NavigationState, params: NavigationParams
     ) -> tuple[dict[str, jax.Array], NavigationState]:
         """``reset(key, params)``, but the "repeat" rule's buffers are ``state``'s
-        (``repeat_restart``): the new episode never reads what they hold, so the episode is
-        the same, and ``envs.wrappers.AutoReset`` need not select (rewrite) them each step."""
+        (``repeat_restart``): what they hold cannot change the new episode's flags
+        (``RepeatState``), so the episode is the same, and ``envs.wrappers.AutoReset`` need
+        not select (rewrite) them each step."""
         obs, fresh = self.reset(key, params)
         if fresh.repeat is None:
             return obs, fresh
