@@ -399,11 +399,12 @@ def test_gpu_lowering_keeps_the_xla_reverse_pass():
     "B,A,k,batched_motion,terminal",
     [
         (1, 9, 3, False, 8),  # one lane: a partial lane block
-        (21, 9, 3, False, 8),  # one full block of 16 and a partial one
+        (21, 9, 3, False, 8),  # full lane blocks (16 or 8 lanes) and a partial one
         (40, 9, 5, False, 8),  # 5x5 kernels
         (21, 9, 3, True, 8),  # a kernel per sample (vmap over the motion)
-        (17, 17, 3, False, None),  # more actions than the permute serves, no terminal
-        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN)
+        (13, 9, 3, False, 3),  # a terminal action that is not the last one
+        (17, 17, 3, False, None),  # more actions than one permute table holds, no terminal
+        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN): past the AVX2 tables
     ],
 )
 def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion, terminal):

@@ -16,27 +16,34 @@
 //     gV_in(s')  = sum_d P(idx(s' - d), d) gsel(s' - d)      (the new carried gV)
 //
 // Layout is batch-last, (..., H, W, B), as everywhere in the engine. Every batch lane is
-// independent (the motion kernel is shared or per lane), so the work is split into blocks
-// of kLanes lanes, each run through all L backups with its own cache-resident scratch,
-// and the blocks are spread over XLA's intra-op thread pool. A block's lanes are one
-// machine vector (GCC vector extensions): 16 with AVX-512, 8 otherwise. A 16-lane vector
-// on an AVX2 machine (two registers each) ran the reverse pass 6.7 times slower than 8
-// lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time permute of a
-// two-register vector and the spills of the per-offset arrays. The one-hot structure of
-// dQ is used through per-lane selects, and for a shared kernel with at most kLanes
-// actions the chosen action's weights are one permute per offset. Per backup there are
-// two passes over the cells: the first recomputes Q and its argmax and does everything
-// but accP, the second accP with its sums in registers (two actions at a time, the
-// terminal action skipped: it has no kernel). Each lane's
-// arithmetic is the same whatever the segment lengths, so both memory strategies, which
-// call this per segment or once, give the same numbers.
+// independent (the motion kernel is shared or per lane), so the work is split into
+// blocks of kLanes lanes, each run through all L backups with its own cache-resident
+// scratch, and the blocks are spread over XLA's intra-op thread pool. A block's lanes
+// are one machine vector (GCC vector extensions): 16 with AVX-512, 8 otherwise. A
+// 16-lane vector on an AVX2 machine (two registers each) ran the reverse pass 6.7 times
+// slower than 8 lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time
+// permute of a two-register vector and the spills of the per-offset arrays. The one-hot
+// structure of dQ is used through per-lane selects, and for a shared kernel with at most
+// 4 kLanes actions the chosen action's weights are one permute per offset and table of
+// kLanes actions. Per backup there are two passes over the cells: the first recomputes Q
+// (all actions' N at once, offsets outermost, so the multiply-add chains are
+// independent) and its argmax and does everything but accP, the second accP in register
+// blocks of actions by offsets (the terminal action skipped: it has no kernel). A last
+// terminal action (CALVIN's "done") is skipped in N and the permutes too: its coef is 0,
+// so its gsel is 0. Scratch is aligned to the cache line, and reward, coef, accR and
+// accG are cell-major (a cell's 4 A vectors contiguous). On the AMD EPYC (AVX2) these
+// made the reverse pass about 1.6 times faster for 3x3 kernels and 2.6 times for 5x5 than
+// the one-action-at-a-time, plane-major, unaligned form before (batch 128, one core).
+// Each lane's arithmetic is the same whatever the segment lengths, so both memory
+// strategies, which call this per segment or once, give the same numbers.
 
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
-#include <vector>
+#include <new>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -51,6 +58,7 @@ constexpr int kLanes = 8;
 #endif
 constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
+constexpr int kTables = 4;       // permute tables for a shared kernel: up to 4 kLanes actions
 
 struct Problem {
   int64_t L, H, W, B, A, D, Bm, kh, kw, terminal;  // terminal: action without successor, or -1
@@ -103,36 +111,126 @@ void Scatter(const T* src, int64_t rows, int64_t B, int64_t b0, int64_t n, T* ds
   for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * B + b0, src + r * kLanes, n * sizeof(T));
 }
 
+// The (A, H W, B) maps reward, coef, accR, accG of lanes [b0, b0 + n) into / out of one
+// cell-major block: field k of action a at cell s is at ((s A + a) 4 + k) kLanes, so a
+// cell's 4 A vectors are contiguous (one stream for the prefetchers, not 4 A planes).
+constexpr int64_t kFields = 4;  // reward, coef, accR, accG
+void GatherCells(const float* src, int64_t A, int64_t HW, int64_t B, int64_t b0, int64_t n, int64_t k, float* dst) {
+  for (int64_t a = 0; a < A; ++a)
+    for (int64_t s = 0; s < HW; ++s) {
+      float* d = dst + ((s * A + a) * kFields + k) * kLanes;
+      std::memcpy(d, src + (a * HW + s) * B + b0, n * sizeof(float));
+      for (int64_t l = n; l < kLanes; ++l) d[l] = 0.0f;
+    }
+}
+void ScatterCells(const float* src, int64_t A, int64_t HW, int64_t B, int64_t b0, int64_t n, int64_t k, float* dst) {
+  for (int64_t a = 0; a < A; ++a)
+    for (int64_t s = 0; s < HW; ++s)
+      std::memcpy(dst + (a * HW + s) * B + b0, src + ((s * A + a) * kFields + k) * kLanes, n * sizeof(float));
+}
+
+// Zero-filled scratch, aligned to the cache line so that no vector load or store of a
+// lane block straddles two lines (std::vector's 16-byte alignment splits half of the
+// 32-byte ones).
+template <typename T>
+struct Scratch {
+  explicit Scratch(int64_t n) : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, Bytes(n)))) {
+    if (!p_) throw std::bad_alloc();
+    std::memset(p_, 0, Bytes(n));
+  }
+  ~Scratch() { std::free(p_); }
+  Scratch(const Scratch&) = delete;
+  Scratch& operator=(const Scratch&) = delete;
+  static size_t Bytes(int64_t n) { return (n * sizeof(T) + 63) / 64 * 64; }
+  T* data() { return p_; }
+  T* begin() { return p_; }
+  T* end() { return p_ + n_; }
+  T& operator[](int64_t i) { return p_[i]; }
+  int64_t n_;
+  T* p_;
+};
+
+// Register blocking of the motion-kernel cotangent: kGA actions by kGD offsets of sums,
+// their kGA selected cotangents and one window value must fit the vector registers (16
+// with AVX2, 32 with AVX-512) or the sums spill.
+struct Block {
+  int64_t actions, offsets;
+};
+constexpr Block Blocking(int64_t kD) {
+#if defined(__AVX512F__)
+  return kD % 9 == 0 ? Block{2, 9} : kD % 5 == 0 ? Block{4, 5} : Block{8, 1};
+#else
+  return kD % 3 == 0 ? Block{2, 3} : kD % 5 == 0 ? Block{2, 5} : Block{4, 1};
+#endif
+}
+
+// accP(a, d) += sum_s [idx(s) = a] gsel(s) V(s + d) for offsets [d0, d0 + kGD), kGA of
+// the actions acts[0 .. na) at a time.
+template <int64_t kGA, int64_t kGD>
+void MotionGradBlock(const float* vp, const int32_t* ix, const float* gsel, float* acc_p, const int64_t* acts,
+                     int64_t na, int64_t d0, int64_t D, int64_t H, int64_t W, int64_t Wp, const int64_t* off) {
+  const vf zero = {};
+  for (int64_t k = 0; k < na; k += kGA) {
+    int32_t a[kGA];
+    vf s[kGA][kGD];
+    for (int64_t j = 0; j < kGA; ++j) {
+      a[j] = k + j < na ? int32_t(acts[k + j]) : -2;  // -2: no lane matches, sums stay 0
+      for (int64_t e = 0; e < kGD; ++e) s[j][e] = a[j] >= 0 ? Load(acc_p + (a[j] * D + d0 + e) * kLanes) : zero;
+    }
+    for (int64_t h = 0; h < H; ++h) {
+      for (int64_t w = 0; w < W; ++w) {
+        const int64_t c = h * W + w;
+        const float* win = vp + (h * Wp + w) * kLanes;
+        const vi idx = LoadI(ix + c * kLanes);
+        const vf gs = Load(gsel + c * kLanes);
+        vf g[kGA];
+        for (int64_t j = 0; j < kGA; ++j) g[j] = idx == a[j] ? gs : zero;
+        for (int64_t e = 0; e < kGD; ++e) {
+          const vf x = Load(win + off[d0 + e]);
+          for (int64_t j = 0; j < kGA; ++j) s[j][e] += g[j] * x;
+        }
+      }
+    }
+    for (int64_t j = 0; j < kGA; ++j)
+      if (a[j] >= 0)
+        for (int64_t e = 0; e < kGD; ++e) Store(acc_p + (a[j] * D + d0 + e) * kLanes, s[j][e]);
+  }
+}
+
 // Lanes [b0, b0 + n), n <= kLanes, of the problem through all L backups. kA, kD > 0:
 // the action and offset counts as compile-time constants (the common shapes, whose
 // loops then unroll and keep their vectors in registers); 0: read from the problem.
-template <int64_t kA, int64_t kD>
+template <int64_t kA, int64_t kD, bool kLastTerminal>
 void RunBlock(const Problem& p, int64_t b0, int64_t n) {
   const int64_t H = p.H, W = p.W, B = p.B;
   const int64_t A = kA ? kA : p.A, D = kD ? kD : p.D;
   const int64_t ph = p.kh / 2, pw = p.kw / 2;
   const int64_t Wp = W + 2 * pw, HWp = (H + 2 * ph) * Wp;
   const int64_t HW = H * W;
-  std::vector<float> vp(HWp * kLanes, 0.0f);  // padded V of this backup
-  std::vector<float> gp(HWp * kLanes, 0.0f);  // padded cotangent of its input
-  std::vector<float> v(HW * kLanes), g(HW * kLanes), gsel(HW * kLanes);
-  std::vector<int32_t> ix(HW * kLanes);  // the chosen actions
-  std::vector<float> acc_r(A * HW * kLanes), acc_g(A * HW * kLanes), coef(A * HW * kLanes), rew(A * HW * kLanes);
-  std::vector<float> acc_p(A * D * kLanes), P(A * D * kLanes);
+  Scratch<float> vp(HWp * kLanes);  // padded V of this backup (zero borders)
+  Scratch<float> gp(HWp * kLanes);  // padded cotangent of its input
+  Scratch<float> v(HW * kLanes), g(HW * kLanes), gsel(HW * kLanes);
+  Scratch<int32_t> ix(HW * kLanes);  // the chosen actions
+  Scratch<float> cells(HW * A * kFields * kLanes);  // reward, coef, accR, accG (GatherCells)
+  Scratch<float> acc_p(A * D * kLanes), P(A * D * kLanes);
   Gather(p.gV, HW, B, b0, n, 0.0f, g.data());
-  Gather(p.accR, A * HW, B, b0, n, 0.0f, acc_r.data());
-  Gather(p.accG, A * HW, B, b0, n, 0.0f, acc_g.data());
-  Gather(p.coef, A * HW, B, b0, n, 0.0f, coef.data());
-  Gather(p.reward, A * HW, B, b0, n, 0.0f, rew.data());
+  GatherCells(p.reward, A, HW, B, b0, n, 0, cells.data());
+  GatherCells(p.coef, A, HW, B, b0, n, 1, cells.data());
+  GatherCells(p.accR, A, HW, B, b0, n, 2, cells.data());
+  GatherCells(p.accG, A, HW, B, b0, n, 3, cells.data());
   Gather(p.accP, A * D, B, b0, n, 0.0f, acc_p.data());
-  // shared kernel: per offset, a vector holding P(a, d) in lane a (for the permute);
-  // otherwise P(a, d) per lane
+  // shared kernel: per offset d and table j, a vector holding P(j kLanes + l, d) in lane l
+  // (for the permutes); otherwise P(a, d) per lane
 #if defined(__clang__)
   const bool shared = false;  // __builtin_shuffle (a run-time permute) is GCC's
 #else
-  const bool shared = p.Bm == 1 && A <= kLanes;
+  const bool shared = p.Bm == 1 && A <= kTables * kLanes;
 #endif
-  if (!shared) {
+  // actions [0, AQ) have a kernel: a last terminal action needs neither its N (0) nor its
+  // weights (its coef is 0, so its gsel is 0 and it scatters nothing)
+  const int64_t AQ = kLastTerminal ? A - 1 : A;
+  const int64_t tables = shared ? (AQ + kLanes - 1) / kLanes : 0;
+  {  // Q reads P as full vectors (memory operands of its multiply-adds)
     if (p.Bm == 1) {
       for (int64_t k = 0; k < A * D; ++k)
         for (int64_t l = 0; l < kLanes; ++l) P[k * kLanes + l] = p.motion[k];
@@ -140,9 +238,13 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
       Gather(p.motion, A * D, B, b0, n, 0.0f, P.data());
     }
   }
-  vf table[kMaxOffsets];
-  for (int64_t d = 0; d < D; ++d)
-    for (int64_t l = 0; l < kLanes; ++l) table[d][l] = shared && l < A ? p.motion[l * D + d] : 0.0f;
+  vf table[kTables][kMaxOffsets];
+  for (int64_t j = 0; j < kTables; ++j)
+    for (int64_t d = 0; d < D; ++d)
+      for (int64_t l = 0; l < kLanes; ++l) {
+        const int64_t a = j * kLanes + l;
+        table[j][d][l] = j < tables && a < A ? p.motion[a * D + d] : 0.0f;
+      }
   int64_t off[kMaxOffsets];  // window offsets in the padded maps
   for (int64_t d = 0; d < D; ++d) off[d] = ((d / p.kw) * Wp + d % p.kw) * kLanes;
 
@@ -159,23 +261,26 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
         float* gwin = gp.data() + (h * Wp + w) * kLanes;
         const vf gv = Load(&g[s * kLanes]);
         const vf zero = {};
-        vf vd[kMaxOffsets], wd[kMaxOffsets];
-        for (int64_t d = 0; d < D; ++d) vd[d] = Load(win + off[d]);
+        vf wd[kMaxOffsets];
         if (i > 0) __builtin_prefetch(p.vs + ((i - 1) * HW + s) * B + b0);  // strided: fetch early
         // Q_a = R_a + coef_a N_a and its first argmax (strict >: the lowest index on ties,
         // as the forward's first_argmax), with N and coef at the chosen action
+        // N_a for all actions at once, offsets outermost: A independent multiply-add chains
+        // (each still summed over d in order) instead of one chain an action at a time
+        vf nacc[kA ? kA : kMaxActions];
+        for (int64_t a = 0; a < AQ; ++a) nacc[a] = zero;
+        for (int64_t d = 0; d < D; ++d) {
+          const vf x = Load(win + off[d]);
+          for (int64_t a = 0; a < AQ; ++a) nacc[a] += Load(&P[(a * D + d) * kLanes]) * x;
+        }
         vf best = zero, nv = zero, c = zero;
         vi idx = {};
         for (int64_t a = 0; a < A; ++a) {
-          const vf ra = Load(&rew[(a * HW + s) * kLanes]);
-          const vf ca = Load(&coef[(a * HW + s) * kLanes]);
+          const vf ra = Load(&cells[((s * A + a) * kFields + 0) * kLanes]);
+          const vf ca = Load(&cells[((s * A + a) * kFields + 1) * kLanes]);
           vf na = zero, q = ra;
           if (a != p.terminal) {
-            if (shared) {
-              for (int64_t d = 0; d < D; ++d) na += p.motion[a * D + d] * vd[d];
-            } else {
-              for (int64_t d = 0; d < D; ++d) na += Load(&P[(a * D + d) * kLanes]) * vd[d];
-            }
+            na = nacc[a];
             q = ra + ca * na;
           }
           if (a == 0) {
@@ -192,9 +297,13 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
         vi m[kMaxActions];
         for (int64_t a = 0; a < A; ++a) m[a] = idx == int32_t(a);
         // the chosen action's kernel weights
-        if (shared) {  // one permute per offset
+        if (shared) {  // one permute per offset and table (indices are taken mod kLanes)
 #if !defined(__clang__)
-          for (int64_t d = 0; d < D; ++d) wd[d] = __builtin_shuffle(table[d], idx);
+          for (int64_t d = 0; d < D; ++d) wd[d] = __builtin_shuffle(table[0][d], idx);
+          for (int64_t j = 1; j < tables; ++j) {
+            const vi hi = idx >= int32_t(j * kLanes);
+            for (int64_t d = 0; d < D; ++d) wd[d] = hi ? __builtin_shuffle(table[j][d], idx) : wd[d];
+          }
 #endif
         } else {
           for (int64_t d = 0; d < D; ++d) wd[d] = zero;
@@ -205,69 +314,46 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
         }
         const vf gs = gv * c;
         const vf gn = gv * nv;
-        // accR, accG at the chosen action
+        // accR, accG at the chosen action (the terminal action's accG gains only zeros: its N is 0)
         for (int64_t a = 0; a < A; ++a) {
-          float* r = &acc_r[(a * HW + s) * kLanes];
-          float* q = &acc_g[(a * HW + s) * kLanes];
+          float* r = &cells[((s * A + a) * kFields + 2) * kLanes];
+          float* q = &cells[((s * A + a) * kFields + 3) * kLanes];
           Store(r, Load(r) + (m[a] ? gv : zero));
-          Store(q, Load(q) + (m[a] ? gn : zero));
+          if (a != p.terminal) Store(q, Load(q) + (m[a] ? gn : zero));
         }
         // transpose of N: scatter gsel through the chosen kernel
         for (int64_t d = 0; d < D; ++d) Store(gwin + off[d], Load(gwin + off[d]) + wd[d] * gs);
         Store(&gsel[s * kLanes], gs);
       }
     }
-    // motion-kernel cotangent, two actions at a time with their 2 D sums in registers
-    // (the terminal action's is never read: its kernel has no successor)
+    // motion-kernel cotangent in register blocks of kGA actions by kGD offsets, each block
+    // one pass over the cells with its sums in registers (the terminal action's is never
+    // read: its kernel has no successor). Every (a, d) sum runs over the cells in the same
+    // order whatever the blocking.
     int64_t acts[kMaxActions], na = 0;
     for (int64_t a = 0; a < A; ++a)
       if (a != p.terminal) acts[na++] = a;
-    for (int64_t k = 0; k < na; k += 2) {
-      const int64_t a0 = acts[k], a1 = k + 1 < na ? acts[k + 1] : -2;
-      float* acc0 = &acc_p[a0 * D * kLanes];
-      float* acc1 = a1 >= 0 ? &acc_p[a1 * D * kLanes] : nullptr;
-      vf s0[kMaxOffsets], s1[kMaxOffsets];
-      const vf zero = {};
-      for (int64_t d = 0; d < D; ++d) {
-        s0[d] = Load(acc0 + d * kLanes);
-        s1[d] = acc1 ? Load(acc1 + d * kLanes) : zero;
-      }
-      for (int64_t h = 0; h < H; ++h) {
-        for (int64_t w = 0; w < W; ++w) {
-          const int64_t s = h * W + w;
-          const float* win = vp.data() + (h * Wp + w) * kLanes;
-          const vi idx = LoadI(&ix[s * kLanes]);
-          const vf gs = Load(&gsel[s * kLanes]);
-          const vf g0 = idx == int32_t(a0) ? gs : zero;
-          const vf g1 = idx == int32_t(a1) ? gs : zero;
-          for (int64_t d = 0; d < D; ++d) {
-            const vf x = Load(win + off[d]);
-            s0[d] += g0 * x;
-            s1[d] += g1 * x;
-          }
-        }
-      }
-      for (int64_t d = 0; d < D; ++d) {
-        Store(acc0 + d * kLanes, s0[d]);
-        if (acc1) Store(acc1 + d * kLanes, s1[d]);
-      }
-    }
+    constexpr int64_t kGA = Blocking(kD).actions, kGD = Blocking(kD).offsets;
+    int64_t d0 = 0;
+    for (; d0 + kGD <= D; d0 += kGD) MotionGradBlock<kGA, kGD>(vp.data(), ix.data(), gsel.data(), acc_p.data(), acts, na, d0, D, H, W, Wp, off);
+    for (; d0 < D; ++d0) MotionGradBlock<kGA, 1>(vp.data(), ix.data(), gsel.data(), acc_p.data(), acts, na, d0, D, H, W, Wp, off);
     for (int64_t h = 0; h < H; ++h)
       std::memcpy(&g[h * W * kLanes], &gp[((h + ph) * Wp + pw) * kLanes], W * kLanes * sizeof(float));
   }
 
   Scatter(g.data(), HW, B, b0, n, p.gV);
-  Scatter(acc_r.data(), A * HW, B, b0, n, p.accR);
-  Scatter(acc_g.data(), A * HW, B, b0, n, p.accG);
+  ScatterCells(cells.data(), A, HW, B, b0, n, 2, p.accR);
+  ScatterCells(cells.data(), A, HW, B, b0, n, 3, p.accG);
   Scatter(acc_p.data(), A * D, B, b0, n, p.accP);
 }
 
 // Block j of the problem: lanes [j kLanes, (j + 1) kLanes), the last one maybe partial.
 void RunBlockIndex(const Problem& p, int64_t j) {
   const int64_t b0 = j * kLanes, n = std::min<int64_t>(kLanes, p.B - b0);
-  if (p.A == 9 && p.D == 9) return RunBlock<9, 9>(p, b0, n);
-  if (p.A == 9 && p.D == 25) return RunBlock<9, 25>(p, b0, n);
-  RunBlock<0, 0>(p, b0, n);
+  const bool last = p.terminal == p.A - 1;  // CALVIN's "done" action
+  if (p.A == 9 && p.D == 9) return last ? RunBlock<9, 9, true>(p, b0, n) : RunBlock<9, 9, false>(p, b0, n);
+  if (p.A == 9 && p.D == 25) return last ? RunBlock<9, 25, true>(p, b0, n) : RunBlock<9, 25, false>(p, b0, n);
+  last ? RunBlock<0, 0, true>(p, b0, n) : RunBlock<0, 0, false>(p, b0, n);
 }
 
 // Work shared by the caller and pool tasks; a task that starts after every block was
