@@ -23,7 +23,8 @@ Metrics per configuration (median of the timed runs after one warm-up run: at le
 ``cell_iterations_per_second`` = states * K * batch / forward seconds (states = H * W, or
 O * H * W embodied); ``forward_seconds``; for the CALVIN settings ``grad_seconds`` (forward
 + backward of a readout loss sum(w * Q) with respect to motion, availability and reward)
-and ``grad_over_forward``; ``compile_seconds`` / ``grad_compile_seconds`` (JAX, apart from
+and ``grad_over_forward`` (the two timed in alternation, the ratio the median of the
+per-round ratios: ``paired_seconds``); ``compile_seconds`` / ``grad_compile_seconds`` (JAX, apart from
 the runs); and, for JAX at the ``memory_batch`` batch size, the peak memory of the compiled
 gradient from XLA's memory analysis for each K in ``memory_iterations``, with both memory
 strategies (``grad_mb_store_k60``, ``grad_mb_recompute_k60``, ...).
@@ -197,6 +198,26 @@ def median_seconds(run: Callable[[], Any], timing: Timing) -> float:
     return statistics.median(times)
 
 
+def paired_seconds(first: Callable[[], Any], second: Callable[[], Any], timing: Timing) -> tuple[float, float, float]:
+    """(median seconds of ``first``, of ``second``, median of second / first per round):
+    the two alternate, one round after another, so that a ratio between them is measured
+    under the same machine load (on a shared VM the speed drifts by 2-4x over minutes,
+    and two medians taken one after the other can land in different phases)."""
+    first(), second()  # warm-up
+    a: list[float] = []
+    b: list[float] = []
+    start = time.perf_counter()
+    while len(a) < timing.repeats or (time.perf_counter() - start < timing.min_seconds and len(a) < MAX_REPEATS):
+        t0 = time.perf_counter()
+        first()
+        t1 = time.perf_counter()
+        second()
+        t2 = time.perf_counter()
+        a.append(t1 - t0)
+        b.append(t2 - t1)
+    return statistics.median(a), statistics.median(b), statistics.median(y / x for x, y in zip(a, b))
+
+
 # --------------------------------------------------------------------------- JAX
 
 
@@ -248,12 +269,15 @@ def run_jax(p, K, timing: Timing, with_grad, memory_ks, progress) -> dict[str, f
     fwd, grad, args = _jax_functions(p, K)
     out: dict[str, float] = {}
     fc, out["compile_seconds"] = _compiled(fwd, args)
-    out["forward_seconds"] = median_seconds(lambda: jax.block_until_ready(fc(*args)), timing)
+    run_fwd = lambda: jax.block_until_ready(fc(*args))
     if grad is not None and with_grad:
         gc, out["grad_compile_seconds"] = _compiled(grad, args)
         # which reverse pass the timed gradient ran: read off the compiled program itself
         out["native_backward"] = float(_native.TARGET in gc.as_text())
-        out["grad_seconds"] = median_seconds(lambda: jax.block_until_ready(gc(*args)), timing)
+        run_grad = lambda: jax.block_until_ready(gc(*args))
+        out["forward_seconds"], out["grad_seconds"], out["grad_over_forward"] = paired_seconds(run_fwd, run_grad, timing)
+    else:
+        out["forward_seconds"] = median_seconds(run_fwd, timing)
     for k in memory_ks:
         for memory in ("store", "recompute"):
             progress(f"memory analysis K={k} {memory}")
@@ -411,7 +435,6 @@ def run_torch(p, K, timing: Timing, with_grad, threads="best") -> dict[str, floa
         threads = min(trial, key=trial.get)
     torch.set_num_threads(int(threads))
     out["torch_threads"] = float(threads)
-    out["forward_seconds"] = median_seconds(fwd, timing)
     if t["kind"] == "dense" and with_grad:
         params = [x.clone().requires_grad_(True) for x in (t["motion"], t["available"], t["reward"])]
 
@@ -421,7 +444,9 @@ def run_torch(p, K, timing: Timing, with_grad, threads="best") -> dict[str, floa
             _, Q = torch_forward(t, K, *params)
             (Q * t["weights"]).sum().backward()
 
-        out["grad_seconds"] = median_seconds(grad, timing)
+        out["forward_seconds"], out["grad_seconds"], out["grad_over_forward"] = paired_seconds(fwd, grad, timing)
+    else:
+        out["forward_seconds"] = median_seconds(fwd, timing)
     return out
 
 
@@ -455,8 +480,6 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         m = run_torch(p, K, timing, with_grad and B <= o["torch_grad_max_batch"], o["torch_threads"])
     m.update(base)
     m["cell_iterations_per_second"] = states * K * B / m["forward_seconds"]
-    if "grad_seconds" in m:
-        m["grad_over_forward"] = m["grad_seconds"] / m["forward_seconds"]
     compile_seconds = m.get("compile_seconds", 0.0) + m.get("grad_compile_seconds", 0.0)
     wall = time.perf_counter() - t0
     ordered = {"cell_iterations_per_second": m.pop("cell_iterations_per_second")}
@@ -486,9 +509,8 @@ def target_rows(records: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, fl
     jp = _get(t, "jax", "plain-9", 1024, "cell_iterations_per_second")
     npp = _get(t, "numpy", "plain-9", 1024, "cell_iterations_per_second")
     jg = _get(t, "jax", "calvin-2d", 128, "grad_seconds")
-    jf = _get(t, "jax", "calvin-2d", 128, "forward_seconds")
     tg = _get(t, "torch", "calvin-2d", 128, "grad_seconds")
-    measured = (jp / npp, jp, tg / jg, jg / jf)
+    measured = (jp / npp, jp, tg / jg, _get(t, "jax", "calvin-2d", 128, "grad_over_forward"))
     K = next((r["metrics"].get("iterations") for r in records if r["metrics"].get("iterations")), None)
     rows = []
     for (name, cmp, thr), v in zip(TARGETS, measured):

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from benchmarks.kernel_speed import MAX_REPEATS, Timing, median_seconds, validate_configuration
+from benchmarks.kernel_speed import MAX_REPEATS, Timing, median_seconds, paired_seconds, validate_configuration
 from jaxplan.errors import ConfigError
 from jaxplan.runner.api import Configuration
 
@@ -24,6 +24,16 @@ def test_median_seconds_runs_at_least_repeats_then_until_min_seconds():
     calls.clear()
     median_seconds(lambda: calls.append(1), Timing(repeats=1, min_seconds=60.0))
     assert len(calls) - 1 == MAX_REPEATS  # a fast run stops at the cap, not after a minute
+
+
+def test_paired_seconds_alternates_the_two_runs_and_gives_the_per_round_ratio():
+    calls = []
+    first = lambda: (calls.append("f"), time.sleep(0.01))
+    second = lambda: (calls.append("g"), time.sleep(0.03))
+    f, g, ratio = paired_seconds(first, second, Timing(repeats=4))
+    assert calls == ["f", "g"] * 5  # warm-up round + 4 timed rounds, each run after the other
+    assert 0.009 <= f < 0.05 and 0.029 <= g < 0.1
+    assert 1.5 < ratio < 4.0  # about 3 (sleep overshoot apart), one ratio per round
 
 
 @pytest.mark.parametrize("options,message", [

@@ -645,15 +645,16 @@ def _reverse_native(carry, first, rest, V0, prm: Params, spec: Spec, iterations:
     coef, reward = maps(_coefficient(prm, spec, dtype)), maps(prm.reward)
     flat = (gV.reshape(H, W, B), accR.reshape(A, H, W, B), accG.reshape(A, H, W, B), accP.reshape(A, D, B))
 
-    def segment_backward(Vs, c):
+    def segment_backward(Vs, c, early=None):
+        early = None if early is None else early.reshape(-1, H, W, B)
         return _native.reverse_2d(
-            Vs.reshape(-1, H, W, B), reward, motion, coef, *c, kernel=spec.kernel, terminal=spec.terminal
+            Vs.reshape(-1, H, W, B), reward, motion, coef, *c, kernel=spec.kernel, terminal=spec.terminal, early=early
         )
 
     if memory == "store":  # all stored segments in one call (same numbers: lanes are independent)
         if rest is not None:
-            flat = segment_backward(rest.reshape((-1,) + rest.shape[2:]), flat)
-        if first is not None:
+            flat = segment_backward(rest.reshape((-1,) + rest.shape[2:]), flat, early=first)
+        elif first is not None:
             flat = segment_backward(first, flat)
         gV, accR, accG, accP = flat
     else:

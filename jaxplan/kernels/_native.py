@@ -79,8 +79,12 @@ def enabled() -> bool:
     return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load()
 
 
-def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int]):
-    """Backpropagate through the backups whose inputs are ``Vs`` (L, H, W, B), last first.
+def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int],
+               early=None):
+    """Backpropagate through the backups whose inputs are ``Vs`` (L, H, W, B), last first,
+    then through those whose inputs are ``early`` (L0, H, W, B), if given: the backups
+    that ran before ``Vs``'s (one call instead of two saves the call's fixed cost, the
+    gathers of the (A, H, W, B) maps into its lane blocks).
 
     ``reward`` and ``coef`` = gamma * A (zero for the terminal action) (A, H, W, B) and
     ``motion`` (A, D, Bm), zero rows for the terminal action, define each backup's Q, whose
@@ -88,11 +92,13 @@ def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int
     (A, H, W, B), ``accP`` (A, D, B); returns the new carry. The ``terminal`` action's
     accP row is left as it is (it has no successor, so no kernel).
     """
+    if early is None:
+        early = jnp.zeros((0,) + Vs.shape[1:], Vs.dtype)
     outs = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (gV, accR, accG, accP))
     call = jax.ffi.ffi_call(
-        TARGET, outs, vmap_method="sequential", input_output_aliases={4: 0, 5: 1, 6: 2, 7: 3}
+        TARGET, outs, vmap_method="sequential", input_output_aliases={5: 0, 6: 1, 7: 2, 8: 3}
     )
     return call(
-        Vs, reward, motion, coef, gV, accR, accG, accP,
+        early, Vs, reward, motion, coef, gV, accR, accG, accP,
         kh=int(kernel[0]), kw=int(kernel[1]), terminal=-1 if terminal is None else int(terminal),
     )

@@ -1,9 +1,10 @@
 // Reverse pass of CALVIN's 2D backup on XLA:CPU, as an XLA FFI custom call.
 //
-// One call backpropagates through the L backups of one segment of the K-loop (last
-// first), for the "dense" kind with O = O' = 1 and no legality mask (see
-// jaxplan/kernels/_engine.py, whose XLA form computes the same quantities). Per backup,
-// from its stored input V and the cotangent gV of its output V' = max_a Q_a:
+// One call backpropagates through L backups of the K-loop (last first), whose stored
+// inputs are two arrays, early and Vs (one or more segments of the loop: early's backups
+// ran first; either may be empty), for the "dense" kind with O = O' = 1 and no legality
+// mask (see jaxplan/kernels/_engine.py, whose XLA form computes the same quantities).
+// Per backup, from its stored input V and the cotangent gV of its output V' = max_a Q_a:
 //
 //     Q_a(s)     = R_a(s) + coef_a(s) N_a(s),  N_a(s) = sum_d P(a, d) V(s + d),
 //                  coef = gamma * A (0 for the terminal action, whose N is 0)
@@ -24,7 +25,7 @@
 // slower than 8 lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time
 // permute of a two-register vector and the spills of the per-offset arrays. The one-hot
 // structure of dQ is used through per-lane selects, and for a shared kernel with at most
-// 4 kLanes actions the chosen action's weights are one permute per offset and table of
+// 8 kLanes actions the chosen action's weights are one permute per offset and table of
 // kLanes actions. Per backup there are two passes over the cells: the first recomputes Q
 // (all actions' N at once, offsets outermost, so the multiply-add chains are
 // independent) and its argmax and does everything but accP, the second accP in register
@@ -58,11 +59,13 @@ constexpr int kLanes = 8;
 #endif
 constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
-constexpr int kTables = 4;       // permute tables for a shared kernel: up to 4 kLanes actions
+constexpr int kTables = 8;       // permute tables for a shared kernel: up to 8 kLanes actions
 
 struct Problem {
   int64_t L, H, W, B, A, D, Bm, kh, kw, terminal;  // terminal: action without successor, or -1
-  const float* vs;      // (L, H, W, B)
+  int64_t L0;           // backups [0, L0) have their inputs in early, [L0, L) in vs
+  const float* early;   // (L0, H, W, B)
+  const float* vs;      // (L - L0, H, W, B)
   const float* reward;  // (A, H, W, B)
   const float* motion;  // (A, D, Bm)
   const float* coef;    // (A, H, W, B)
@@ -71,6 +74,11 @@ struct Problem {
   float* accG;          // (A, H, W, B)     in/out
   float* accP;          // (A, D, B)        in/out
 };
+
+// The stored input of backup i (of the call's L, in the order they ran).
+inline const float* Input(const Problem& p, int64_t i) {
+  return i < p.L0 ? p.early + i * p.H * p.W * p.B : p.vs + (i - p.L0) * p.H * p.W * p.B;
+}
 
 // One vector of kLanes batch lanes (GCC/Clang vector extensions: one AVX-512 or one AVX2
 // register), and its integer and mask twin.
@@ -129,14 +137,14 @@ void ScatterCells(const float* src, int64_t A, int64_t HW, int64_t B, int64_t b0
       std::memcpy(dst + (a * HW + s) * B + b0, src + ((s * A + a) * kFields + k) * kLanes, n * sizeof(float));
 }
 
-// Zero-filled scratch, aligned to the cache line so that no vector load or store of a
+// Scratch (zero-filled on request), aligned to the cache line so that no vector load or store of a
 // lane block straddles two lines (std::vector's 16-byte alignment splits half of the
 // 32-byte ones).
 template <typename T>
 struct Scratch {
-  explicit Scratch(int64_t n) : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, Bytes(n)))) {
+  Scratch(int64_t n, bool zero) : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, Bytes(n)))) {
     if (!p_) throw std::bad_alloc();
-    std::memset(p_, 0, Bytes(n));
+    if (zero) std::memset(p_, 0, Bytes(n));
   }
   ~Scratch() { std::free(p_); }
   Scratch(const Scratch&) = delete;
@@ -207,12 +215,13 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
   const int64_t ph = p.kh / 2, pw = p.kw / 2;
   const int64_t Wp = W + 2 * pw, HWp = (H + 2 * ph) * Wp;
   const int64_t HW = H * W;
-  Scratch<float> vp(HWp * kLanes);  // padded V of this backup (zero borders)
-  Scratch<float> gp(HWp * kLanes);  // padded cotangent of its input
-  Scratch<float> v(HW * kLanes), g(HW * kLanes), gsel(HW * kLanes);
-  Scratch<int32_t> ix(HW * kLanes);  // the chosen actions
-  Scratch<float> cells(HW * A * kFields * kLanes);  // reward, coef, accR, accG (GatherCells)
-  Scratch<float> acc_p(A * D * kLanes), P(A * D * kLanes);
+  // only vp's zero border is read before it is written: the rest is gathered or filled
+  Scratch<float> vp(HWp * kLanes, true);  // padded V of this backup (zero borders)
+  Scratch<float> gp(HWp * kLanes, false);  // padded cotangent of its input (zeroed per backup)
+  Scratch<float> v(HW * kLanes, false), g(HW * kLanes, false), gsel(HW * kLanes, false);
+  Scratch<int32_t> ix(HW * kLanes, false);  // the chosen actions
+  Scratch<float> cells(HW * A * kFields * kLanes, false);  // reward, coef, accR, accG (GatherCells)
+  Scratch<float> acc_p(A * D * kLanes, false), P(A * D * kLanes, false);
   Gather(p.gV, HW, B, b0, n, 0.0f, g.data());
   GatherCells(p.reward, A, HW, B, b0, n, 0, cells.data());
   GatherCells(p.coef, A, HW, B, b0, n, 1, cells.data());
@@ -249,7 +258,8 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
   for (int64_t d = 0; d < D; ++d) off[d] = ((d / p.kw) * Wp + d % p.kw) * kLanes;
 
   for (int64_t i = p.L - 1; i >= 0; --i) {
-    Gather(p.vs + i * HW * B, HW, B, b0, n, 0.0f, v.data());
+    Gather(Input(p, i), HW, B, b0, n, 0.0f, v.data());
+    const float* next = i > 0 ? Input(p, i - 1) + b0 : nullptr;  // the next backup's input
     for (int64_t h = 0; h < H; ++h)
       std::memcpy(&vp[((h + ph) * Wp + pw) * kLanes], &v[h * W * kLanes], W * kLanes * sizeof(float));
     std::fill(gp.begin(), gp.end(), 0.0f);
@@ -262,16 +272,28 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
         const vf gv = Load(&g[s * kLanes]);
         const vf zero = {};
         vf wd[kMaxOffsets];
-        if (i > 0) __builtin_prefetch(p.vs + ((i - 1) * HW + s) * B + b0);  // strided: fetch early
+        if (next) __builtin_prefetch(next + s * B);  // strided: fetch early
         // Q_a = R_a + coef_a N_a and its first argmax (strict >: the lowest index on ties,
         // as the forward's first_argmax), with N and coef at the chosen action
-        // N_a for all actions at once, offsets outermost: A independent multiply-add chains
-        // (each still summed over d in order) instead of one chain an action at a time
+        // N_a, each summed over d in order. With the action count known at compile time
+        // (and a few actions), all actions at once, offsets outermost: A independent
+        // multiply-add chains in registers. Otherwise an action at a time from the window
+        // in registers (A sums would live in memory).
         vf nacc[kA ? kA : kMaxActions];
-        for (int64_t a = 0; a < AQ; ++a) nacc[a] = zero;
-        for (int64_t d = 0; d < D; ++d) {
-          const vf x = Load(win + off[d]);
-          for (int64_t a = 0; a < AQ; ++a) nacc[a] += Load(&P[(a * D + d) * kLanes]) * x;
+        if (kA) {
+          for (int64_t a = 0; a < AQ; ++a) nacc[a] = zero;
+          for (int64_t d = 0; d < D; ++d) {
+            const vf x = Load(win + off[d]);
+            for (int64_t a = 0; a < AQ; ++a) nacc[a] += Load(&P[(a * D + d) * kLanes]) * x;
+          }
+        } else {
+          vf vd[kMaxOffsets];
+          for (int64_t d = 0; d < D; ++d) vd[d] = Load(win + off[d]);
+          for (int64_t a = 0; a < AQ; ++a) {
+            vf na = zero;
+            for (int64_t d = 0; d < D; ++d) na += Load(&P[(a * D + d) * kLanes]) * vd[d];
+            nacc[a] = na;
+          }
         }
         vf best = zero, nv = zero, c = zero;
         vi idx = {};
@@ -378,7 +400,7 @@ void CopyIfNeeded(float* dst, const float* src, size_t n) {
   if (dst != src) std::memcpy(dst, src, n * sizeof(float));
 }
 
-ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::F32> reward,
+ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::F32> reward,
                    ffi::Buffer<ffi::F32> motion, ffi::Buffer<ffi::F32> coef,
                    ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<ffi::F32> accr_in,
                    ffi::Buffer<ffi::F32> accg_in, ffi::Buffer<ffi::F32> accp_in, int64_t kh,
@@ -386,11 +408,14 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<f
                    ffi::ResultBuffer<ffi::F32> accr_out, ffi::ResultBuffer<ffi::F32> accg_out,
                    ffi::ResultBuffer<ffi::F32> accp_out) {
   auto vd = vs.dimensions();
+  auto ed = early.dimensions();
   auto md = motion.dimensions();
-  if (vd.size() != 4 || md.size() != 3 || reward.dimensions().size() != 4)
-    return ffi::Error::InvalidArgument("calvin_reverse_2d: Vs (L, H, W, B), motion (A, D, Bm)");
+  if (vd.size() != 4 || ed.size() != 4 || md.size() != 3 || reward.dimensions().size() != 4 ||
+      ed[1] != vd[1] || ed[2] != vd[2] || ed[3] != vd[3])
+    return ffi::Error::InvalidArgument("calvin_reverse_2d: early and Vs (L, H, W, B), motion (A, D, Bm)");
   Problem p;
-  p.L = vd[0];
+  p.L0 = ed[0];
+  p.L = ed[0] + vd[0];
   p.H = vd[1];
   p.W = vd[2];
   p.B = vd[3];
@@ -402,6 +427,7 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<f
   p.terminal = terminal;
   if (p.A > kMaxActions || p.D != kh * kw || p.D > kMaxOffsets || (p.Bm != 1 && p.Bm != p.B))
     return ffi::Error::InvalidArgument("calvin_reverse_2d: unsupported kernel or action count");
+  p.early = early.typed_data();
   p.vs = vs.typed_data();
   p.reward = reward.typed_data();
   p.motion = motion.typed_data();
@@ -432,6 +458,7 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> vs, ffi::Buffer<f
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse2D, Reverse,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // early Vs
                                   .Arg<ffi::Buffer<ffi::F32>>()  // Vs
                                   .Arg<ffi::Buffer<ffi::F32>>()  // reward
                                   .Arg<ffi::Buffer<ffi::F32>>()  // motion
