@@ -249,3 +249,24 @@ def test_resume_keys_follow_each_configurations_own_options(tmp_path):
     assert other["vin"] == base["vin"] and other["calvin"] != base["calvin"]
     assert all(keys(epochs=3)[a] != base[a] for a in base)
     assert all(keys(seeds=(0, 1, 2))[a] != base[a] for a in base)
+
+
+def test_versions_record_the_optional_baseline_packages_only_when_installed(monkeypatch):
+    from importlib import metadata
+
+    from jaxplan.runner import provenance
+
+    real = metadata.version
+
+    def version(name):
+        if name == "torch":
+            return "9.9.9"
+        if name in ("stable-baselines3", "sb3-contrib"):
+            raise metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(provenance.metadata, "version", version)
+    v = provenance.versions()
+    assert v["torch"] == "9.9.9"
+    assert "stable-baselines3" not in v and "sb3-contrib" not in v
+    assert v["jax"] == real("jax")

@@ -14,6 +14,8 @@ PACKAGES = (
     "jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "brax", "gymnasium",
     "opencv-python-headless", "jaxplan",
 )
+# baselines' optional environments (benchmarks/requirements-*.txt): recorded when installed
+OPTIONAL_PACKAGES = ("torch", "stable-baselines3", "sb3-contrib")
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -39,6 +41,11 @@ def versions() -> dict[str, str]:
             out[p] = metadata.version(p)
         except metadata.PackageNotFoundError:
             out[p] = "not installed"
+    for p in OPTIONAL_PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            pass
     return out
 
 
