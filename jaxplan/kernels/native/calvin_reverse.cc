@@ -137,9 +137,9 @@ void ScatterCells(const float* src, int64_t A, int64_t HW, int64_t B, int64_t b0
       std::memcpy(dst + (a * HW + s) * B + b0, src + ((s * A + a) * kFields + k) * kLanes, n * sizeof(float));
 }
 
-// Scratch (zero-filled on request), aligned to the cache line so that no vector load or store of a
-// lane block straddles two lines (std::vector's 16-byte alignment splits half of the
-// 32-byte ones).
+// Scratch (zero-filled on request), aligned to the cache line so that no vector load or
+// store of a lane block straddles two lines (std::vector's 16-byte alignment splits half
+// of the 32-byte ones).
 template <typename T>
 struct Scratch {
   Scratch(int64_t n, bool zero) : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, Bytes(n)))) {
