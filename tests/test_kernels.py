@@ -404,7 +404,7 @@ def test_gpu_lowering_keeps_the_xla_reverse_pass():
         (21, 9, 3, True, 8),  # a kernel per sample (vmap over the motion)
         (13, 9, 3, False, 3),  # a terminal action that is not the last one
         (17, 17, 3, False, None),  # more actions than one permute table holds, no terminal
-        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN): past the AVX2 tables
+        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN): 5 permute tables with AVX2, action count not a compile-time constant
     ],
 )
 def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion, terminal):
