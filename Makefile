@@ -16,10 +16,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install -q -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
-# CALVIN's 2D reverse pass on CPU as a native XLA FFI kernel (jaxplan/kernels/_native.py),
-# compiled against the installed jaxlib's headers for this machine's CPU.
+# The native CPU kernels as XLA FFI targets (jaxplan/kernels/_native.py: CALVIN's 2D reverse
+# pass, the plain 2D backup's forward loop), compiled against the installed jaxlib's headers
+# for this machine's CPU.
 NATIVE := jaxplan/kernels/native/libjaxplan_native.so
-$(NATIVE): jaxplan/kernels/native/calvin_reverse.cc $(STAMP)
+$(NATIVE): $(wildcard jaxplan/kernels/native/*.cc jaxplan/kernels/native/*.h) $(STAMP)
 	$(BIN)/python -m jaxplan.kernels.native
 
 install: $(STAMP) $(NATIVE)

@@ -269,6 +269,8 @@ def run_jax(p, K, timing: Timing, with_grad, memory_ks, progress) -> dict[str, f
     fwd, grad, args = _jax_functions(p, K)
     out: dict[str, float] = {}
     fc, out["compile_seconds"] = _compiled(fwd, args)
+    # which forward loop ran (the plain backup's native one, or XLA's): read off the program
+    out["native_forward"] = float(_native.MOVES_TARGET in fc.as_text())
     run_fwd = lambda: jax.block_until_ready(fc(*args))
     if grad is not None and with_grad:
         gc, out["grad_compile_seconds"] = _compiled(grad, args)
@@ -548,11 +550,15 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         ok = "-" if not math.isfinite(v) else ("yes" if (v >= thr if cmp == ">=" else v <= thr) else "no")
         lines.append(f"| {name} | {cmp} {_fmt(thr)} | {_fmt(v)} | {ok} |")
     native = sorted({s for (a, s, b), m in t.items() if a == "jax" and m.get("native_backward")})
+    native_fwd = sorted({s for (a, s, b), m in t.items() if a == "jax" and m.get("native_forward")})
     lines += [
         "",
         "JAX backward: the native CPU kernel (`jaxplan/kernels/native/calvin_reverse.cc`) for "
         + (", ".join(native) if native else "no setting")
-        + "; XLA's form (`jaxplan/kernels/_engine.py`) for the others.",
+        + "; XLA's form (`jaxplan/kernels/_engine.py`) for the others. "
+        + "JAX forward: the native CPU loop (`jaxplan/kernels/native/moves_forward.cc`) for "
+        + (", ".join(native_fwd) if native_fwd else "no setting")
+        + "; XLA's for the others.",
         "",
         "## Forward throughput (cell-iterations/s) and forward+backward seconds per batch",
         "",

@@ -445,6 +445,102 @@ def test_native_reverse_takes_the_first_of_tied_actions(monkeypatch):
         close(gn, gx, 1e-5, 1e-5)
 
 
+# --------------------------------------------------------------------------- native CPU forward of the plain backup
+
+
+def same_bits(a, b):
+    """Equal bit for bit (NaN where NaN, otherwise the same float32 bits: -0.0 is not 0.0)."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    keep = ~np.isnan(a)
+    np.testing.assert_array_equal(a[keep].view(np.int32), b[keep].view(np.int32))
+
+
+# moves with a no-successor action in the middle and a two-row jump (padding 2 x 1)
+ODD_MOVES = ((1, 0), None, (0, -1), (-2, 1), (0, 1))
+
+
+def plain_case(seed, B, moves, cell_reward, coef, legal, walls=False):
+    """Batch-last inputs of plain_value_iteration_batched: reward per cell or per action,
+    coef "gamma" (scalar), "lane_gamma" ((B,) gammas) or "available" (per cell, some 0),
+    legal a random mask or None; ``walls`` makes some cells all-illegal (their V is -inf,
+    and moves into them read -inf)."""
+    rng = np.random.default_rng(seed)
+    A, H, W = len(moves), 6, 7
+    shape = (A, H, W, B) if cell_reward else (A, 1, 1, 1)
+    reward = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    gamma = jnp.asarray(rng.uniform(0.5, 1.0, size=B), jnp.float32) if coef == "lane_gamma" else GAMMA
+    available = None
+    if coef == "available":
+        av = rng.uniform(0.2, 1.0, size=(A, H, W, B)) * (rng.uniform(size=(A, H, W, B)) > 0.2)
+        available = jnp.asarray(av, jnp.float32)
+    mask = None
+    if legal:
+        m = rng.uniform(size=(A, H, W, B)) < 0.7
+        if walls:
+            m[:, rng.uniform(size=(H, W, B)) < 0.2] = False
+        mask = jnp.asarray(m)
+    return moves, available, reward, gamma, mask
+
+
+@pytest.mark.parametrize(
+    "B,moves,cell_reward,coef,legal,walls",
+    [
+        (5, GRID_MOVES, False, "gamma", True, False),  # one partial lane block
+        (21, GRID_MOVES, True, "lane_gamma", True, True),  # full blocks and a partial one; -inf values
+        (13, GRID_MOVES, False, "available", False, False),  # no legality mask
+        (9, GRID_MOVES, True, "available", True, True),  # 0 * -inf: NaN Q where a move is legal
+        (17, ODD_MOVES, True, "available", True, True),  # moves not the grid's: the general loop
+    ],
+)
+def test_native_plain_forward_equals_the_xla_form_bit_for_bit(monkeypatch, B, moves, cell_reward, coef, legal, walls):
+    """The native forward loop gives XLA's numbers exactly (same multiply-add, same max
+    chain), batched and under vmap, for several iteration counts."""
+    from jaxplan.kernels import _native
+
+    moves, available, reward, gamma, mask = plain_case(21, B, moves, cell_reward, coef, legal, walls)
+
+    def build():
+        out = {}
+        for K in (2, 9):
+            fwd = jax.jit(lambda r, a, g, m: plain_value_iteration_batched(moves, a, r, g, K, legal=m))
+            out[f"K{K}"] = fwd(reward, available, gamma, mask)
+            out[f"lowered{K}"] = np.asarray(_native.MOVES_TARGET in fwd.lower(reward, available, gamma, mask).as_text())
+        if cell_reward and coef != "lane_gamma":  # vmap over the batch axis, moved first
+            out["vmap"] = jax.vmap(
+                lambda r, a, m: plain_value_iteration(moves, a, r, GAMMA, 5, legal=m), in_axes=-1,
+            )(reward, available, mask)
+        return out
+
+    native, xla = _native_and_xla(monkeypatch, build)
+    for K in (2, 9):
+        assert native[f"lowered{K}"] and not xla[f"lowered{K}"]
+        for a, b in zip(native[f"K{K}"], xla[f"K{K}"]):
+            same_bits(a, b)
+    if "vmap" in native:
+        for a, b in zip(native["vmap"], xla["vmap"]):
+            same_bits(a, b)
+    V = np.asarray(native["K9"][0])
+    assert np.isfinite(V).any() and (not walls or np.isneginf(V).any())
+
+
+def test_native_plain_forward_is_not_in_gradients_gpu_lowerings_or_single_problems():
+    """Differentiated, the plain forward keeps XLA's loop (which stores the backward's
+    inputs); lowered for CUDA it has no native call; nor below the batch where it pays."""
+    from jaxplan.kernels import _engine, _native
+
+    B = _engine.NATIVE_MOVES_MIN_BATCH
+    moves, available, reward, gamma, mask = plain_case(22, B, GRID_MOVES, True, "gamma", True)
+    fwd = lambda r: plain_value_iteration_batched(moves, available, r, gamma, 6, legal=mask)[0].sum()
+    assert _native.MOVES_TARGET in jax.jit(fwd).lower(reward).as_text()
+    assert _native.MOVES_TARGET not in jax.jit(jax.grad(fwd)).lower(reward).as_text()
+    cuda = jax.export.export(jax.jit(fwd), platforms=["cuda"])(reward).mlir_module()
+    assert _native.MOVES_TARGET not in cuda
+    one = lambda r: plain_value_iteration(moves, None, r, gamma, 6, legal=mask[..., 0])[0].sum()
+    assert _native.MOVES_TARGET not in jax.jit(one).lower(reward[..., 0]).as_text()
+
+
 # --------------------------------------------------------------------------- plain moves
 
 

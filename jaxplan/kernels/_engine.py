@@ -43,8 +43,10 @@ per-action cotangent (``pending``) for the same reason.
 
 On CPU, the reverse loop of the 2D dense kind (CALVIN's 2D backup) runs instead as one
 native call per segment (``_native``, ``native/calvin_reverse.cc``: the same quantities,
-with the argmax recomputed there from the stored V); ``lax.platform_dependent`` keeps the
-XLA form above for every other platform.
+with the argmax recomputed there from the stored V), and the forward loop of the 2D moves
+kind (the plain grid backup), when nothing differentiates it, as one native call
+(``native/moves_forward.cc``: the same numbers, bit for bit); ``lax.platform_dependent``
+keeps the XLA forms above for every other platform.
 """
 
 from __future__ import annotations
@@ -476,6 +478,50 @@ def _run_keeping_inputs(V: jax.Array, prm: Params, spec: Spec, length: int):
     return lax.scan(lambda v, _: (value_step(v, prm, spec), v), V, None, length=length)
 
 
+def _run_segments(V: jax.Array, prm: Params, spec: Spec, length: int) -> jax.Array:
+    """``length`` backups from V in ``forward``'s segments (a first one of ``rem``, then
+    ``full`` of ``seg``: the loop structure every forward shares)."""
+    rem, seg, full = _segments(length)
+    V = _run(V, prm, spec, rem)
+    if full:
+        V = lax.scan(lambda v, _: (_run(v, prm, spec, seg), None), V, None, length=full)[0]
+    return V
+
+
+# Smallest batch for the native forward loop: one lane of its 8-lane blocks (AVX2) ran 0.8
+# times as fast as XLA's loop, 4 lanes 2.5 times, 1024 lanes 1.7 times (plain 9-move
+# backup, 15x15, K = 60, paired in one process on the 2-core AMD EPYC).
+NATIVE_MOVES_MIN_BATCH = 4
+
+
+def _uses_native_moves(prm: Params, spec: Spec) -> bool:
+    """The native CPU forward loop covers the 2D fixed-move kind (see ``_native``)."""
+    return (spec.kind == "moves" and spec.orientations == 1 and spec.sources == 1
+            and spec.batch >= NATIVE_MOVES_MIN_BATCH
+            and spec.num_actions <= _native.MAX_MOVES and prm.reward.dtype == jnp.float32 and _native.enabled())
+
+
+def _run_native_moves(V: jax.Array, prm: Params, spec: Spec, length: int) -> jax.Array:
+    """``_run_segments`` as one native call (CPU, 2D moves; the same numbers)."""
+    A, H, W, B = spec.num_actions, spec.height, spec.width, spec.batch
+    dtype = V.dtype
+
+    def per_action(x):  # (A, H, W, B) if x varies over the map, else (A, 1, 1, B)
+        shape = (1,) * (5 - x.ndim) + tuple(x.shape)
+        hw = (H, W) if shape[2:4] != (1, 1) else (1, 1)
+        return jnp.broadcast_to(x, (A, 1) + hw + (B,)).reshape((A,) + hw + (B,))
+
+    gamma = prm.gamma.reshape((1,) * 4 + prm.gamma.shape)
+    coef = gamma if prm.available is None else gamma * prm.available
+    legal = jnp.ones((), bool) if prm.legal is None else prm.legal
+    legal = jnp.broadcast_to(legal, spec.map_shape).reshape(A, H, W, B)
+    moves = tuple(None if m[0] is None else m[0][1:] for m in spec.moves)
+    out = _native.moves_forward_2d(
+        V.reshape(H, W, B), per_action(prm.reward.astype(dtype)), per_action(coef.astype(dtype)), legal, length, moves
+    )
+    return out.reshape(spec.value_shape)
+
+
 def _last_backup(V: jax.Array, prm: Params, spec: Spec):
     qs = _q_list(pad_value(V, spec), prm, spec)
     return max_chain(qs), jnp.stack(qs)
@@ -496,6 +542,12 @@ def forward(
     V0 = _initial_value(prm, spec, v0)
     if iterations == 0:
         return (V0, jnp.stack(_initial_q(prm, spec))), None
+    if not residuals and iterations > 1 and _uses_native_moves(prm, spec):
+        V = lax.platform_dependent(
+            V0, prm, cpu=partial(_run_native_moves, spec=spec, length=iterations - 1),
+            default=partial(_run_segments, spec=spec, length=iterations - 1),
+        )
+        return _last_backup(V, prm, spec), None
     keep = residuals and memory == "store"
     rem, seg, full = _segments(iterations - 1)
     V, first = V0, None

@@ -1,4 +1,5 @@
-"""Native (C++, XLA FFI) reverse pass of CALVIN's 2D backup on CPU (internal).
+"""Native (C++, XLA FFI) CPU kernels of the engine (internal): the reverse pass of CALVIN's
+2D backup and the forward K-loop of the fixed-move 2D backup.
 
 XLA:CPU compiles the forward backup well but not its reverse: the motion-kernel cotangent
 ``dP(a, d) = sum_s gN(a, s) V(s + d)`` is a reduction to 81 numbers per backup, which it
@@ -8,8 +9,14 @@ lane-block by lane-block with cache-resident scratch (see its header for the equ
 ``_engine`` uses it on CPU for the 2D dense kind and keeps its XLA form everywhere else
 (GPU, embodied 3D, fixed moves) and whenever the library is not built.
 
+The plain grid backup (``"moves"`` kind, 2D: the shortest-path oracles) XLA:CPU compiles
+to one pass over the whole batch per backup, which at batch 1024 streams its maps from L3
+every backup. ``native/moves_forward.cc`` runs all the backups of one block of lanes in
+scratch that stays in the first cache levels; ``_engine`` uses it on CPU for the forward
+loop of calls that are not differentiated (same numbers, bit for bit).
+
 Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
-``native/calvin_reverse.cc`` against the FFI headers that jaxlib ships into
+``native/*.cc`` against the FFI headers that jaxlib ships into
 ``native/libjaxplan_native.so``. ``JAXPLAN_NATIVE=0`` in the environment turns the native
 path off (read when a function is traced), e.g. to compare the two forms.
 """
@@ -26,18 +33,21 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 HERE = Path(__file__).parent / "native"
-SOURCE = HERE / "calvin_reverse.cc"
+SOURCES = (HERE / "calvin_reverse.cc", HERE / "moves_forward.cc")
+HEADERS = (HERE / "common.h",)
 LIBRARY = HERE / "libjaxplan_native.so"
 TARGET = "jaxplan_calvin_reverse_2d"
+MOVES_TARGET = "jaxplan_moves_forward_2d"
 
 
 def compile_command() -> list[str]:
-    """The g++ command that builds ``LIBRARY`` from ``SOURCE``."""
+    """The g++ command that builds ``LIBRARY`` from ``SOURCES``."""
     return [
         os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC",
-        "-fno-math-errno", "-isystem", jax.ffi.include_dir(), str(SOURCE), "-o", str(LIBRARY),
+        "-fno-math-errno", "-isystem", jax.ffi.include_dir(), *map(str, SOURCES), "-o", str(LIBRARY),
     ]
 
 
@@ -53,20 +63,23 @@ def build() -> Path:
 
 @lru_cache(maxsize=None)
 def _load() -> bool:
-    if not LIBRARY.exists() or LIBRARY.stat().st_mtime < SOURCE.stat().st_mtime:
-        state = "is older than its source" if LIBRARY.exists() else "is not built"
+    newest = max(f.stat().st_mtime for f in SOURCES + HEADERS)
+    if not LIBRARY.exists() or LIBRARY.stat().st_mtime < newest:
+        state = "is older than its sources" if LIBRARY.exists() else "is not built"
         warnings.warn(
-            f"jaxplan: the native CPU kernel {state} (build it with `python -m jaxplan.kernels.native`,"
-            " which `make install` runs); CALVIN's 2D backward uses its slower XLA form",
+            f"jaxplan: the native CPU kernels' library {state} (build it with `python -m jaxplan.kernels.native`,"
+            " which `make install` runs); CALVIN's 2D backward and the plain 2D backup use their slower XLA forms",
             stacklevel=2,
         )
         return False
     lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxplanCalvinReverse2D), platform="cpu")
+    jax.ffi.register_ffi_target(MOVES_TARGET, jax.ffi.pycapsule(lib.JaxplanMovesForward2D), platform="cpu")
     return True
 
 
-MAX_ACTIONS, MAX_OFFSETS = 64, 49  # kMaxActions, kMaxOffsets in the source
+MAX_ACTIONS, MAX_OFFSETS = 64, 49  # kMaxActions, kMaxOffsets in calvin_reverse.cc
+MAX_MOVES = 64  # kMaxMoves in moves_forward.cc
 
 
 def supports(num_actions: int, kernel: tuple[int, int]) -> bool:
@@ -102,3 +115,15 @@ def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int
         early, Vs, reward, motion, coef, gV, accR, accG, accP,
         kh=int(kernel[0]), kw=int(kernel[1]), terminal=-1 if terminal is None else int(terminal),
     )
+
+
+def moves_forward_2d(v0, reward, coef, legal, iterations: int, moves: tuple):
+    """``iterations`` fixed-move backups from ``v0`` (H, W, B) (``native/moves_forward.cc``).
+
+    ``reward`` and ``coef`` = gamma * availability are (A, H, W, B) or, when they do not
+    vary over the map, (A, 1, 1, B); ``legal`` bool (A, H, W, B); ``moves[a]`` is
+    (dr, dc) or None (no successor: Q_a = R_a). Returns V after the backups.
+    """
+    table = np.array([(0, 0, 0) if m is None else (1, int(m[0]), int(m[1])) for m in moves], np.int64).reshape(-1)
+    call = jax.ffi.ffi_call(MOVES_TARGET, jax.ShapeDtypeStruct(v0.shape, v0.dtype), vmap_method="sequential")
+    return call(v0, reward, coef, legal, iterations=np.int64(iterations), moves=table)

@@ -39,24 +39,15 @@
 // strategies, which call this per segment or once, give the same numbers.
 
 #include <algorithm>
-#include <atomic>
 #include <cstdint>
-#include <cstdlib>
 #include <cstring>
-#include <memory>
-#include <new>
 
-#include "xla/ffi/api/ffi.h"
-
-namespace ffi = xla::ffi;
+#include "common.h"
 
 namespace {
 
-#if defined(__AVX512F__)
-constexpr int kLanes = 16;
-#else
-constexpr int kLanes = 8;
-#endif
+using namespace jaxplan_native;
+
 constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 constexpr int kTables = 8;       // permute tables for a shared kernel: up to 8 kLanes actions
@@ -80,45 +71,6 @@ inline const float* Input(const Problem& p, int64_t i) {
   return i < p.L0 ? p.early + i * p.H * p.W * p.B : p.vs + (i - p.L0) * p.H * p.W * p.B;
 }
 
-// One vector of kLanes batch lanes (GCC/Clang vector extensions: one AVX-512 or one AVX2
-// register), and its integer and mask twin.
-typedef float vf __attribute__((vector_size(4 * kLanes)));
-typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
-
-inline vf Load(const float* p) {
-  vf v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-inline void Store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
-inline vi LoadI(const int32_t* p) {
-  vi v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-
-// Strided (…, B) lanes [b0, b0 + n) into / out of a contiguous (…, kLanes) block; lanes
-// past n are filled with `fill` on the way in and dropped on the way out.
-template <typename T>
-void Gather(const T* src, int64_t rows, int64_t B, int64_t b0, int64_t n, T fill, T* dst) {
-  if (n == kLanes) {  // fixed-size copies: inlined vector moves
-    for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * kLanes, src + r * B + b0, kLanes * sizeof(T));
-    return;
-  }
-  for (int64_t r = 0; r < rows; ++r) {
-    std::memcpy(dst + r * kLanes, src + r * B + b0, n * sizeof(T));
-    for (int64_t l = n; l < kLanes; ++l) dst[r * kLanes + l] = fill;
-  }
-}
-template <typename T>
-void Scatter(const T* src, int64_t rows, int64_t B, int64_t b0, int64_t n, T* dst) {
-  if (n == kLanes) {
-    for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * B + b0, src + r * kLanes, kLanes * sizeof(T));
-    return;
-  }
-  for (int64_t r = 0; r < rows; ++r) std::memcpy(dst + r * B + b0, src + r * kLanes, n * sizeof(T));
-}
-
 // The (A, H W, B) maps reward, coef, accR, accG of lanes [b0, b0 + n) into / out of one
 // cell-major block: field k of action a at cell s is at ((s A + a) 4 + k) kLanes, so a
 // cell's 4 A vectors are contiguous (one stream for the prefetchers, not 4 A planes).
@@ -136,27 +88,6 @@ void ScatterCells(const float* src, int64_t A, int64_t HW, int64_t B, int64_t b0
     for (int64_t s = 0; s < HW; ++s)
       std::memcpy(dst + (a * HW + s) * B + b0, src + ((s * A + a) * kFields + k) * kLanes, n * sizeof(float));
 }
-
-// Scratch (zero-filled on request), aligned to the cache line so that no vector load or
-// store of a lane block straddles two lines (std::vector's 16-byte alignment splits half
-// of the 32-byte ones).
-template <typename T>
-struct Scratch {
-  Scratch(int64_t n, bool zero) : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, Bytes(n)))) {
-    if (!p_) throw std::bad_alloc();
-    if (zero) std::memset(p_, 0, Bytes(n));
-  }
-  ~Scratch() { std::free(p_); }
-  Scratch(const Scratch&) = delete;
-  Scratch& operator=(const Scratch&) = delete;
-  static size_t Bytes(int64_t n) { return (n * sizeof(T) + 63) / 64 * 64; }
-  T* data() { return p_; }
-  T* begin() { return p_; }
-  T* end() { return p_ + n_; }
-  T& operator[](int64_t i) { return p_[i]; }
-  int64_t n_;
-  T* p_;
-};
 
 // Register blocking of the motion-kernel cotangent: kGA actions by kGD offsets of sums,
 // their kGA selected cotangents and one window value must fit the vector registers (16
@@ -378,24 +309,6 @@ void RunBlockIndex(const Problem& p, int64_t j) {
   last ? RunBlock<0, 0, true>(p, b0, n) : RunBlock<0, 0, false>(p, b0, n);
 }
 
-// Work shared by the caller and pool tasks; a task that starts after every block was
-// taken returns at once, so the caller never waits on a task that has not started.
-struct Shared {
-  Problem p;
-  int64_t blocks;
-  std::atomic<int64_t> next{0};
-  std::atomic<int64_t> done{0};
-};
-
-void Drain(Shared& sh) {
-  for (;;) {
-    const int64_t j = sh.next.fetch_add(1);
-    if (j >= sh.blocks) return;
-    RunBlockIndex(sh.p, j);
-    sh.done.fetch_add(1, std::memory_order_release);
-  }
-}
-
 void CopyIfNeeded(float* dst, const float* src, size_t n) {
   if (dst != src) std::memcpy(dst, src, n * sizeof(float));
 }
@@ -442,14 +355,7 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffe
   CopyIfNeeded(p.accP, accp_in.typed_data(), accp_in.element_count());
   if (p.L == 0) return ffi::Error::Success();
 
-  auto sh = std::make_shared<Shared>();
-  sh->p = p;
-  sh->blocks = (p.B + kLanes - 1) / kLanes;
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), sh->blocks) - 1;
-  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([sh] { Drain(*sh); });
-  Drain(*sh);
-  while (sh->done.load(std::memory_order_acquire) < sh->blocks) {
-  }
+  ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p](int64_t j) { RunBlockIndex(p, j); });
   return ffi::Error::Success();
 }
 
