@@ -1,8 +1,9 @@
 """env-speed: environment steps per second, vmapped over a batch, auto-reset on.
 
 One configuration = (policy, environment, batch size). The measured program resets
-``batch`` environments and runs ``steps`` vmapped steps of a uniformly random policy in a
-``lax.scan`` through the AutoReset and EpisodeStatistics wrappers (the code path a
+``batch`` environments and runs ``steps`` vmapped steps of a uniformly random policy (its
+actions and the steps' keys drawn ``DRAW_BLOCK`` steps at a time) in a ``lax.scan``
+through the AutoReset and EpisodeStatistics wrappers (the code path a
 training run uses); the program returns a checksum of every observation, so none of the
 step's work is dropped by XLA's dead-code elimination. Compile time is measured apart; run time is the median of
 ``repeats`` executions. steps_per_second = batch * steps / run seconds.
@@ -60,6 +61,27 @@ def observation_checksum(obs: Any) -> jax.Array:
     return sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree.leaves(obs))
 
 
+# The random policy's actions and the steps' keys are drawn this many steps at a time, in
+# one call each, not per step: on CPU JAX lowers threefry as a rolled loop of five
+# iterations, and at 4096 environments its per-step calls (a randint for the actions, a
+# split for the keys) took as long as the fully observable maze's step itself. Drawn in
+# blocks, inside the timed program all the same, that step ran 1.26 times as fast
+# (11.4M against 9.2M steps/s, paired in one process on the 2-core AMD EPYC).
+DRAW_BLOCK = 50
+
+
+def draw_random_policy(space: Any, key: jax.Array, steps: int, batch: int) -> tuple[jax.Array, jax.Array]:
+    """Uniformly random actions of ``space`` and independent step keys for ``steps`` steps
+    of ``batch`` environments: (steps, batch, ...) each, one draw per kind."""
+    k_act, k_step = jax.random.split(key)
+    if isinstance(space, Discrete):
+        actions = jax.random.randint(k_act, (steps, batch), 0, space.n, dtype=space.dtype)
+    else:
+        actions = jax.vmap(space.sample)(jax.random.split(k_act, steps * batch))
+        actions = actions.reshape((steps, batch) + actions.shape[1:])
+    return actions, jax.random.split(k_step, (steps, batch))
+
+
 def make_rollout(env: Any, params: Any, batch: int, steps: int, consume_obs: bool = True):
     """train(key) -> totals of a random-policy rollout of ``batch`` envs for ``steps`` steps.
 
@@ -67,27 +89,32 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int, consume_obs: boo
     construction (benchmarks/profile_po_step.py times the step that way too)."""
     space = env.action_space(params)
 
-    def sample_actions(key: jax.Array) -> jax.Array:
-        if isinstance(space, Discrete):  # one draw for the whole batch
-            return jax.random.randint(key, (batch,), 0, space.n, dtype=space.dtype)
-        return jax.vmap(space.sample)(jax.random.split(key, batch))
+    def step(state, xs):
+        actions, keys = xs
+        obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            keys, state, actions, params
+        )
+        checksum = observation_checksum(obs) if consume_obs else jnp.zeros(())
+        return state, (reward.sum(), (terminated | truncated).sum(), checksum)
+
+    def run_block(state, key, n):
+        return jax.lax.scan(step, state, draw_random_policy(space, key, n, batch))
 
     def rollout(key: jax.Array) -> dict[str, jax.Array]:
-        k_reset, k_run = jax.random.split(key)
+        k_reset, k_run, k_rest = jax.random.split(key, 3)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch), params)
-
-        def body(carry, _):
-            state, key = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            actions = sample_actions(k_act)
-            obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_step, batch), state, actions, params
+        full, rest = divmod(steps, DRAW_BLOCK)
+        outs = []
+        if full:
+            state, out = jax.lax.scan(
+                lambda s, k: run_block(s, k, DRAW_BLOCK), state, jax.random.split(k_run, full)
             )
-            checksum = observation_checksum(obs) if consume_obs else jnp.zeros(())
-            return (state, key), (reward.sum(), (terminated | truncated).sum(), checksum)
-
-        _, (rewards, ends, checksums) = jax.lax.scan(body, (state, k_run), None, length=steps)
-        return {"reward_sum": rewards.sum(), "episodes": ends.sum(), "observation_checksum": checksums.sum()}
+            outs.append(out)
+        if rest:
+            state, out = run_block(state, k_rest, rest)
+            outs.append(out)
+        rewards, ends, checksums = (sum(o[i].sum() for o in outs) for i in range(3))
+        return {"reward_sum": rewards, "episodes": ends, "observation_checksum": checksums}
 
     return rollout
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks.env_speed import make_rollout
+from benchmarks.env_speed import DRAW_BLOCK, draw_random_policy, make_rollout
+from envs.core import Environment, EnvParams
 from envs.registry import make
+from envs.spaces import Box, Discrete
 from envs.wrappers import wrap
 
 
@@ -39,3 +42,47 @@ def test_options_take_the_settings_sub_table_and_refuse_other_tables() -> None:
     bad = Configuration("env-speed", "cpu", "random", "corridor-10", "batch-64", (0,), {"mazes": {"steps": 1}}, None)
     with pytest.raises(ConfigError, match=r"option table \[mazes\] must be named after a setting"):
         options_for(bad)
+
+
+
+class _Tally(Environment):
+    """Test env: reward = the action taken (Discrete(5)); the episode ends every 7 steps."""
+
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams(max_steps=7)
+
+    def reset(self, key, params):
+        return jnp.zeros(()), jnp.zeros((), jnp.int32)
+
+    def step(self, key, state, action, params):
+        t = state + 1
+        return jnp.zeros(()), t, action.astype(jnp.float32), t >= 7, jnp.zeros((), bool), {}
+
+    def action_space(self, params):
+        return Discrete(5)
+
+
+@pytest.mark.parametrize("steps", [3, DRAW_BLOCK, 2 * DRAW_BLOCK + 9])
+def test_rollout_takes_every_step_once(steps: int) -> None:
+    """With the draws made DRAW_BLOCK steps at a time (and a last partial block), every
+    step of every env is taken once: one episode end per 7 steps of each env, and the
+    rewards (the actions) average the uniform policy's 2."""
+    env = _Tally()
+    batch = 64
+    out = jax.jit(make_rollout(wrap(env), env.default_params, batch, steps, consume_obs=False))(jax.random.key(0))
+    assert int(out["episodes"]) == batch * (steps // 7)
+    assert abs(float(out["reward_sum"]) / (batch * steps) - 2.0) < 0.25
+
+
+def test_random_policy_draws_are_uniform_and_keys_distinct() -> None:
+    actions, keys = draw_random_policy(Discrete(5), jax.random.key(1), 30, 40)
+    assert actions.shape == (30, 40) and keys.shape == (30, 40)
+    counts = np.bincount(np.asarray(actions).ravel(), minlength=5)
+    assert counts.min() > 0.8 * 1200 / 5 and counts.max() < 1.2 * 1200 / 5
+    data = np.asarray(jax.random.key_data(keys)).reshape(1200, -1)
+    assert len({tuple(row) for row in data}) == 1200
+    box_actions, _ = draw_random_policy(Box(-1.0, 1.0, (3,)), jax.random.key(2), 4, 6)
+    assert box_actions.shape == (4, 6, 3)
+    flat = np.asarray(box_actions).reshape(-1, 3)
+    assert np.all(np.abs(flat) <= 1.0) and len(np.unique(flat[:, 0])) == 24
