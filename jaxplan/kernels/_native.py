@@ -9,11 +9,12 @@ lane-block by lane-block with cache-resident scratch (see its header for the equ
 ``_engine`` uses it on CPU for the 2D dense kind and keeps its XLA form everywhere else
 (GPU, embodied 3D, fixed moves) and whenever the library is not built.
 
-The plain grid backup (``"moves"`` kind, 2D: the shortest-path oracles) XLA:CPU compiles
-to one pass over the whole batch per backup, which at batch 1024 streams its maps from L3
-every backup. ``native/moves_forward.cc`` runs all the backups of one block of lanes in
-scratch that stays in the first cache levels; ``_engine`` uses it on CPU for the forward
-loop of calls that are not differentiated (same numbers, bit for bit).
+The plain grid backup (``"moves"`` kind, 2D: ``plain_value_iteration[_batched]``) XLA:CPU
+compiles to one pass over the whole batch per backup, its maps (2 MB at batch 1024) read
+from L3 every backup. ``native/moves_forward.cc`` runs all the backups of one block of
+lanes in scratch that stays in the first cache levels; ``_engine`` uses it on CPU for the
+forward loop of calls that are not differentiated, at batch 4 and more (same numbers, bit
+for bit).
 
 Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
 ``native/*.cc`` against the FFI headers that jaxlib ships into
