@@ -81,26 +81,10 @@ struct Problem {
   float* out;                   // (H, W, B)
 };
 
-// n <= kLanes lanes from src to dst, the rest of dst's kLanes filled with `fill` (a
-// fixed-size copy, inlined as vector moves, for a full block).
-template <typename T>
-inline void LanesIn(T* dst, const T* src, int64_t n, T fill) {
-  if (n == kLanes) {
-    std::memcpy(dst, src, kLanes * sizeof(T));
-    return;
-  }
-  std::memcpy(dst, src, n * sizeof(T));
-  for (int64_t l = n; l < kLanes; ++l) dst[l] = fill;
-}
-inline void LanesOut(float* dst, const float* src, int64_t n) {
-  if (n == kLanes) return (void)std::memcpy(dst, src, kLanes * sizeof(float));
-  std::memcpy(dst, src, n * sizeof(float));
-}
-
 // Field a of cell s of an (A, HW or 1, B) map, lanes [b0, b0 + n), into (cells, A, kLanes).
 void GatherByCell(const float* src, int64_t A, int64_t cells, int64_t B, int64_t b0, int64_t n, float* dst) {
   for (int64_t s = 0; s < cells; ++s)
-    for (int64_t a = 0; a < A; ++a) LanesIn(dst + (s * A + a) * kLanes, src + (a * cells + s) * B + b0, n, 0.0f);
+    for (int64_t a = 0; a < A; ++a) Gather(src + (a * cells + s) * B, 1, B, b0, n, 0.0f, dst + (s * A + a) * kLanes);
 }
 
 // kA > 0: the action count as a compile-time constant, and with kStay >= 0 the one action
@@ -119,13 +103,11 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
   for (int64_t s = 0; s < HW; ++s)
     for (int64_t a = 0; a < A; ++a) {
       int8_t* d = legal.data() + (s * A + a) * kLanes;
-      LanesIn(d, reinterpret_cast<const int8_t*>(p.legal + (a * HW + s) * B + b0), n, int8_t(0));
+      Gather(reinterpret_cast<const int8_t*>(p.legal + (a * HW + s) * B), 1, B, b0, n, int8_t(0), d);
       for (int64_t l = 0; l < kLanes; ++l) d[l] = -d[l];  // bool 0 / 1 -> 0 / -1
     }
-  for (int64_t h = 0; h < H; ++h)
-    for (int64_t w = 0; w < W; ++w) {
-      LanesIn(va.data() + ((h + p.ph) * Wp + w + p.pw) * kLanes, p.v0 + (h * W + w) * B + b0, n, 0.0f);
-    }
+  for (int64_t h = 0; h < H; ++h)  // row h into the padded map's interior
+    Gather(p.v0 + h * W * B, W, B, b0, n, 0.0f, va.data() + ((h + p.ph) * Wp + p.pw) * kLanes);
   int64_t off[kMaxMoves];
   bool has[kMaxMoves];
   for (int64_t a = 0; a < A; ++a) {
@@ -157,8 +139,7 @@ void RunBlock(const Problem& p, int64_t b0, int64_t n) {
     std::swap(vin, vout);
   }
   for (int64_t h = 0; h < H; ++h)
-    for (int64_t w = 0; w < W; ++w)
-      LanesOut(p.out + (h * W + w) * B + b0, vin + ((h + p.ph) * Wp + w + p.pw) * kLanes, n);
+    Scatter(vin + ((h + p.ph) * Wp + p.pw) * kLanes, W, B, b0, n, p.out + h * W * B);
 }
 
 template <int64_t kA, int64_t kStay>
