@@ -5,7 +5,8 @@
 
 SUITE is a suite name (a file in benchmarks/), ``default`` (every default suite at its
 bench preset, what ``make bench`` runs), ``all``, or a path to a suite .toml file.
-Bad input gets one line on stderr and exit status 2.
+Bad input gets one line on stderr and exit status 2; a run that stops using the CPU (a
+deadlock, ``jaxplan.runner.watchdog``) one line and exit status 3.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ quadratic, so the numbers depend on the seed, the algorithm and the options."""
 from __future__ import annotations
 
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +43,8 @@ def run_configuration(cfg, ctx):
     crash = os.environ.get("JAXPLAN_TEST_CRASH_AT")
     if crash and cfg.label == crash:
         raise KeyboardInterrupt
+    if cfg.label == os.environ.get("JAXPLAN_TEST_STALL_AT"):  # a deadlock's signature: no CPU used
+        time.sleep(120)
     marker = os.environ.get("JAXPLAN_TEST_MARKER")
     if marker:
         with open(marker, "a") as f:

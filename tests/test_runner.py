@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -17,6 +18,7 @@ import pytest
 from conftest import cli_env, fixture_suite_text
 from jaxplan.runner import results as res
 from jaxplan.runner.bench import run_suite
+from jaxplan.runner.watchdog import IdleWatchdog
 from jaxplan.runner.seeds import map_seed_batches, run_seeds, seed_batches
 from jaxplan.runner.suites import load_suite_file
 from schema import check_results
@@ -90,6 +92,47 @@ def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
     resumed = json.loads((d / "results.json").read_text())
     fresh = _run(suite_file, tmp_path / "fresh")
     assert [r["metrics"] for r in resumed["records"]] == [r["metrics"] for r in fresh["records"]]
+
+
+def test_a_stalled_configuration_stops_the_sweep_with_one_line_and_resumes(suite_file, tmp_path):
+    """A configuration that stops using the CPU (a deadlocked XLA:CPU pool) ends the run
+    after JAXPLAN_IDLE_LIMIT seconds with exit status 3 and one line naming it, instead of
+    sleeping forever; the configurations finished before it are kept."""
+    out = tmp_path / "out"
+    marker = tmp_path / "ran.txt"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_STALL_AT="momentum/easy/a",
+             JAXPLAN_IDLE_LIMIT="2", JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 3, r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("jaxplan: error:")]
+    assert len(errors) == 1 and "no progress in fixture/smoke momentum/easy/a" in errors[0], r.stderr
+    assert "Traceback" not in r.stderr
+    d = out / "fixture" / "smoke"
+    assert not (d / "results.json").exists()
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 0, r.stderr
+    assert "resuming: 2 already done" in r.stderr
+
+
+def test_idle_watchdog_waits_through_busy_stretches_and_fires_once_idle():
+    fired = []
+    with IdleWatchdog(0.6, lambda cpu, idle: fired.append((cpu, idle)), poll_s=0.1):
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:  # busy: more than the limit, never idle for it
+            sum(i * i for i in range(1000))
+        assert fired == []
+        time.sleep(1.5)
+    assert len(fired) == 1 and fired[0][1] >= 0.6 and fired[0][0] < 0.1
+    with IdleWatchdog(0, lambda cpu, idle: fired.append(1)):  # 0 = off
+        time.sleep(0.3)
+    assert len(fired) == 1
+
+
+@pytest.mark.parametrize("value", ["soon", "-1", "nan"])
+def test_a_bad_idle_limit_is_one_line_and_writes_nothing(suite_file, tmp_path, value):
+    r = _cli("bench", str(suite_file), "--out", str(tmp_path / "out"), JAXPLAN_IDLE_LIMIT=value)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "JAXPLAN_IDLE_LIMIT must be a number of seconds" in r.stderr
+    assert not (tmp_path / "out").exists()
 
 
 def test_changed_suite_does_not_resume_stale_partial(suite_file, tmp_path):

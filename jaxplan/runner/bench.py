@@ -23,6 +23,7 @@ from jaxplan.runner.api import Configuration, ConfigurationResult, SeedRun
 from jaxplan.runner.provenance import now, provenance
 from jaxplan.runner.seeds import run_seeds
 from jaxplan.runner.suites import Preset, Suite
+from jaxplan.runner.watchdog import IdleWatchdog, exit_idle, idle_limit
 
 
 def default_cache_dir() -> Path:
@@ -133,6 +134,15 @@ def generic_table(records: list[dict[str, Any]], suite: Suite, preset: str) -> s
     return "\n".join(lines) + "\n"
 
 
+def _idle_limit_here() -> float:
+    """The idle watchdog's limit (``jaxplan.runner.watchdog``); 0 (off) unless every
+    computation runs on the host CPU."""
+    limit = idle_limit()
+    import jax
+
+    return limit if jax.default_backend() == "cpu" else 0.0
+
+
 def run_suite(
     suite: Suite,
     preset_name: str,
@@ -151,6 +161,7 @@ def run_suite(
     if callable(validate):  # bad option values fail before anything runs
         for cfg in configs:
             validate(cfg)
+    watch_limit = _idle_limit_here()
     out_dir = output_dir(Path(out), suite, preset_name)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -174,28 +185,31 @@ def run_suite(
     per_program = f" ({width} per program)" if width != len(seeds_used) else ""
     log(f"[{suite.name}/{preset_name}] {n} configurations x {len(seeds_used)} seeds{per_program} -> {out_dir}"
         + (f" (resuming: {resumed} already done)" if resumed else ""))
-    for i, cfg in enumerate(configs, 1):
-        if cfg.label in partial.done:
-            log(f"  ({i}/{n}) {cfg.label}: done earlier, skipped")
-            continue
-        log(f"  ({i}/{n}) {cfg.label} ...")
-        t0 = time.perf_counter()
-        try:
-            result = _check_result(cfg, module.run_configuration(cfg, ctx))
-        except ConfigError:
-            raise
-        wall = time.perf_counter() - t0
-        entry = {
-            "metrics": [dict(m) for m in result.metrics],
-            "compile_seconds": float(result.compile_seconds),
-            "run_seconds": float(result.run_seconds),
-            "wall_seconds": wall,
-            "extras": result.extras,
-            "key": keys[cfg.label],
-        }
-        partial.add(cfg.label, entry)
-        log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
-            + _short(result.metrics))
+    running = [""]
+    with IdleWatchdog(watch_limit, exit_idle(lambda: f"{suite.name}/{preset_name} {running[0]}")):
+        for i, cfg in enumerate(configs, 1):
+            if cfg.label in partial.done:
+                log(f"  ({i}/{n}) {cfg.label}: done earlier, skipped")
+                continue
+            log(f"  ({i}/{n}) {cfg.label} ...")
+            running[0] = cfg.label
+            t0 = time.perf_counter()
+            try:
+                result = _check_result(cfg, module.run_configuration(cfg, ctx))
+            except ConfigError:
+                raise
+            wall = time.perf_counter() - t0
+            entry = {
+                "metrics": [dict(m) for m in result.metrics],
+                "compile_seconds": float(result.compile_seconds),
+                "run_seconds": float(result.run_seconds),
+                "wall_seconds": wall,
+                "extras": result.extras,
+                "key": keys[cfg.label],
+            }
+            partial.add(cfg.label, entry)
+            log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
+                + _short(result.metrics))
 
     records: list[dict[str, Any]] = []
     extras: dict[str, Any] = {}
