@@ -17,7 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from jaxplan.errors import ConfigError, UserError
+import jax
+
+from jaxplan.errors import UserError
 from jaxplan.runner import results as res
 from jaxplan.runner.api import Configuration, ConfigurationResult, SeedRun
 from jaxplan.runner.provenance import now, provenance
@@ -138,8 +140,6 @@ def _idle_limit_here() -> float:
     """The idle watchdog's limit (``jaxplan.runner.watchdog``); 0 (off) unless every
     computation runs on the host CPU."""
     limit = idle_limit()
-    import jax
-
     return limit if jax.default_backend() == "cpu" else 0.0
 
 
@@ -194,10 +194,7 @@ def run_suite(
             log(f"  ({i}/{n}) {cfg.label} ...")
             running[0] = cfg.label
             t0 = time.perf_counter()
-            try:
-                result = _check_result(cfg, module.run_configuration(cfg, ctx))
-            except ConfigError:
-                raise
+            result = _check_result(cfg, module.run_configuration(cfg, ctx))
             wall = time.perf_counter() - t0
             entry = {
                 "metrics": [dict(m) for m in result.metrics],

@@ -47,8 +47,9 @@ def idle_limit() -> float:
 
 
 class IdleWatchdog:
-    """A daemon thread that calls ``on_idle(cpu_seconds, limit_s)`` once the process has used
-    less than ``BUSY_CPU_SHARE`` of a core in every poll for ``limit_s`` seconds.
+    """A daemon thread that calls ``on_idle(cpu_seconds, idle_seconds)`` once the process has
+    used less than ``BUSY_CPU_SHARE`` of a core in every poll for ``limit_s`` seconds (the
+    CPU seconds and wall seconds since the last busy poll).
 
     ``time.process_time`` sums the CPU time of all the process' threads (XLA's pools
     included), so compiling or running on any thread counts as progress."""
