@@ -115,14 +115,17 @@ def test_a_stalled_configuration_stops_the_sweep_with_one_line_and_resumes(suite
 
 def test_idle_watchdog_waits_through_busy_stretches_and_fires_once_idle():
     fired = []
-    with IdleWatchdog(0.6, lambda cpu, idle: fired.append((cpu, idle)), poll_s=0.1):
+    with IdleWatchdog(0.6, lambda doing, cpu, idle: fired.append((doing, cpu, idle)), poll_s=0.1) as watchdog:
         t_end = time.monotonic() + 1.5
         while time.monotonic() < t_end:  # busy: more than the limit, never idle for it
             sum(i * i for i in range(1000))
         assert fired == []
+        watchdog.doing = "the idle part"
         time.sleep(1.5)
-    assert len(fired) == 1 and fired[0][1] >= 0.6 and fired[0][0] < 0.1
-    with IdleWatchdog(0, lambda cpu, idle: fired.append(1)):  # 0 = off
+    assert len(fired) == 1
+    doing, cpu, idle = fired[0]
+    assert doing == "the idle part" and idle >= 0.6 and cpu < 0.1
+    with IdleWatchdog(0, lambda doing, cpu, idle: fired.append(1)):  # 0 = off
         time.sleep(0.3)
     assert len(fired) == 1
 

@@ -185,14 +185,13 @@ def run_suite(
     per_program = f" ({width} per program)" if width != len(seeds_used) else ""
     log(f"[{suite.name}/{preset_name}] {n} configurations x {len(seeds_used)} seeds{per_program} -> {out_dir}"
         + (f" (resuming: {resumed} already done)" if resumed else ""))
-    running = [""]
-    with IdleWatchdog(watch_limit, exit_idle(lambda: f"{suite.name}/{preset_name} {running[0]}")):
+    with IdleWatchdog(watch_limit, exit_idle(f"{suite.name}/{preset_name}")) as watchdog:
         for i, cfg in enumerate(configs, 1):
             if cfg.label in partial.done:
                 log(f"  ({i}/{n}) {cfg.label}: done earlier, skipped")
                 continue
             log(f"  ({i}/{n}) {cfg.label} ...")
-            running[0] = cfg.label
+            watchdog.doing = cfg.label
             t0 = time.perf_counter()
             result = _check_result(cfg, module.run_configuration(cfg, ctx))
             wall = time.perf_counter() - t0

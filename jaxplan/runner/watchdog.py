@@ -47,17 +47,20 @@ def idle_limit() -> float:
 
 
 class IdleWatchdog:
-    """A daemon thread that calls ``on_idle(cpu_seconds, idle_seconds)`` once the process has
-    used less than ``BUSY_CPU_SHARE`` of a core in every poll for ``limit_s`` seconds (the
-    CPU seconds and wall seconds since the last busy poll).
+    """A daemon thread that calls ``on_idle(doing, cpu_seconds, idle_seconds)`` once the
+    process has used less than ``BUSY_CPU_SHARE`` of a core in every poll for ``limit_s``
+    seconds (the CPU seconds and wall seconds since the last busy poll). ``doing`` is the
+    ``doing`` attribute at that moment: the caller sets it to what is running (the CLI: the
+    configuration's label).
 
     ``time.process_time`` sums the CPU time of all the process' threads (XLA's pools
     included), so compiling or running on any thread counts as progress."""
 
-    def __init__(self, limit_s: float, on_idle: Callable[[float, float], None], poll_s: Optional[float] = None):
+    def __init__(self, limit_s: float, on_idle: Callable[[str, float, float], None], poll_s: Optional[float] = None):
         self.limit_s = float(limit_s)
         self.poll_s = float(poll_s) if poll_s is not None else min(30.0, max(0.2, self.limit_s / 10))
         self.on_idle = on_idle
+        self.doing = ""
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
 
@@ -81,16 +84,17 @@ class IdleWatchdog:
                 busy_at, idle_cpu = wall_now, cpu_now
             cpu, wall = cpu_now, wall_now
             if wall_now - busy_at >= self.limit_s:
-                self.on_idle(cpu_now - idle_cpu, wall_now - busy_at)
+                self.on_idle(self.doing, cpu_now - idle_cpu, wall_now - busy_at)
                 return
 
 
-def exit_idle(what: Callable[[], str]) -> Callable[[float, float], None]:
-    """``on_idle`` for the CLI: one line on stderr, then exit ``EXIT_IDLE`` at once
-    (``os._exit``: a deadlocked pool would also block a normal interpreter shutdown)."""
+def exit_idle(where: str) -> Callable[[str, float, float], None]:
+    """``on_idle`` for the CLI: one line on stderr naming ``where`` and what was running,
+    then exit ``EXIT_IDLE`` at once (``os._exit``: a deadlocked pool would also block a
+    normal interpreter shutdown)."""
 
-    def on_idle(cpu_s: float, idle_s: float) -> None:
-        print(f"jaxplan: error: no progress in {what()}: {cpu_s:.1f} s of CPU in the last {idle_s:.0f} s, so the "
+    def on_idle(doing: str, cpu_s: float, idle_s: float) -> None:
+        print(f"jaxplan: error: no progress in {where} {doing}: {cpu_s:.1f} s of CPU in the last {idle_s:.0f} s, so the "
               f"process looks deadlocked (README, \"Known hang on small CPUs\"); finished configurations are kept, "
               f"rerun the same command to resume, or set {IDLE_LIMIT_ENV}=0 to wait regardless", file=sys.stderr,
               flush=True)
