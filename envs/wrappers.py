@@ -80,6 +80,15 @@ class Wrapper(Environment):
     def step(self, key: jax.Array, state: Any, action: jax.Array, params: Any) -> StepResult:
         return self.env.step(key, state, action, params)
 
+    def reset_reusing(self, key: jax.Array, state: Any, params: Any) -> tuple[PyTree, Any]:
+        """The inner environment's ``reset_reusing`` where this wrapper keeps the inner
+        ``reset`` (its state is then the inner state, as in ``AutoReset``), so buffer reuse
+        survives wrappers stacked under ``AutoReset``; ``reset`` where it overrides ``reset``
+        (its state is its own)."""
+        if type(self).reset is Wrapper.reset:
+            return self.env.reset_reusing(key, state, params)
+        return self.reset(key, params)
+
     def observation_space(self, params: Any) -> Space:
         return self.env.observation_space(params)
 

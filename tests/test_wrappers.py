@@ -341,6 +341,45 @@ def test_proxy_is_safe_before_init_and_for_dunders() -> None:
         blank.env
 
 
+def test_reset_reusing_reaches_the_environment_through_wrappers_that_keep_its_reset() -> None:
+    """A wrapper that keeps the inner ``reset`` (so the inner state) forwards
+    ``reset_reusing``, so buffer reuse survives it under ``AutoReset``; one with its own
+    state (``EpisodeStatistics``) resets through its ``reset``."""
+    calls = []
+
+    class SpyCorridor(Corridor):
+        def reset_reusing(self, key, state, params):
+            calls.append(state)
+            return self.reset(key, params)
+
+    class DoubleReward(Wrapper):  # overrides step only: its state is the corridor's
+        def step(self, key, state, action, params):
+            obs, state, reward, terminated, truncated, info = self.env.step(key, state, action, params)
+            return obs, state, 2 * reward, terminated, truncated, info
+
+    env = SpyCorridor(length=2)
+    params = env.default_params
+    _, state = env.reset(jax.random.key(0), params)
+    for wrapped in (Wrapper(env), DoubleReward(env), AutoReset(DoubleReward(env))):
+        calls.clear()
+        obs, got = wrapped.reset_reusing(jax.random.key(1), state, params)
+        assert len(calls) == 1 and calls[0] is state
+        expected = env.reset(jax.random.key(1), params)
+        for a, b in zip(jax.tree.leaves((obs, got)), jax.tree.leaves(expected), strict=True):
+            np.testing.assert_array_equal(a, b)
+    calls.clear()
+    stats = EpisodeStatistics(env)
+    _, stats_state = stats.reset(jax.random.key(0), params)
+    _, got = stats.reset_reusing(jax.random.key(1), stats_state, params)
+    assert calls == [] and type(got) is type(stats_state)
+    # AutoReset over the step-only wrapper resets through the corridor's reset_reusing
+    auto = AutoReset(DoubleReward(env))
+    calls.clear()
+    jax.jit(lambda k, s: auto.step(k, s, jnp.int32(0), params))(jax.random.key(2), state)
+    assert len(calls) == 1
+    check_env(DoubleReward(env), params, num_steps=12, batch=2)  # its reset_reusing is checked too
+
+
 def test_shared_env_check_on_wrapped_envs() -> None:
     env = wrap(BankEnv())
     report = check_env(env, env.default_params, num_steps=12, batch=2)
