@@ -84,10 +84,10 @@ class Wrapper(Environment):
         """The inner environment's ``reset_reusing`` where this wrapper keeps the inner
         ``reset`` (its state is then the inner state, as in ``AutoReset``), so buffer reuse
         survives wrappers stacked under ``AutoReset``; ``reset`` where it overrides ``reset``
-        (its state is its own)."""
+        (its state is its own), as ``Environment.reset_reusing`` does."""
         if type(self).reset is Wrapper.reset:
             return self.env.reset_reusing(key, state, params)
-        return self.reset(key, params)
+        return super().reset_reusing(key, state, params)
 
     def observation_space(self, params: Any) -> Space:
         return self.env.observation_space(params)
