@@ -8,7 +8,7 @@ SUITES ?= default
 # Empty: each suite's own bench_preset (see `jaxplan list`); e.g. PRESET=smoke for all.
 PRESET ?=
 
-.PHONY: install bench test clean
+.PHONY: install bench test test-all clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -29,7 +29,13 @@ install: $(STAMP) $(NATIVE)
 bench: $(STAMP) $(NATIVE)
 	$(BIN)/jaxplan bench $(SUITES) $(if $(PRESET),--preset $(PRESET))
 
+# The quick tier (CI's; at most ten minutes on a 2-core machine): every module's tests and
+# every suite's smoke preset, without the tests marked `slow`.
 test: $(STAMP) $(NATIVE)
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q -m "not slow"
+
+# Everything: the quick tier plus the longer learning tests and MJX parity on every task.
+test-all: $(STAMP) $(NATIVE)
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 clean:

@@ -7,10 +7,11 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
-# Tests compile the same programs in many processes (the CLI runs in subprocesses): a
-# persistent XLA cache, shared by them, cuts CI time. Benchmarks do not use it by default,
-# so the compile seconds they report are real compilations.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".cache" / "jax-tests"))
+# Tests compile the same programs in many processes (the CLI runs in subprocesses) and on
+# every run: a persistent XLA cache in the virtualenv, shared by them, saves compiling them
+# again. Benchmarks do not use it by default, so the compile seconds they report are real
+# compilations.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(sys.prefix) / "jax-cache-tests"))
 sys.path.insert(0, str(TESTS))
 
 

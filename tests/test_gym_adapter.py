@@ -128,12 +128,10 @@ def test_gymnasium_env_checker_corridor(kwargs) -> None:
 
 
 def test_gymnasium_env_checker_maze() -> None:
-    pytest.importorskip("envs.navigation", reason="envs/navigation.py (the maze env) is not written yet")
     _checked_without_warnings("jaxplan/Maze-v0", default_num_levels=4)  # a small level bank
 
 
 def test_gymnasium_env_checker_cartpole() -> None:
-    pytest.importorskip("envs.cartpole", reason="envs/cartpole.py is not written yet")
     _checked_without_warnings("jaxplan/CartPole-v1")
 
 

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from envs import grid, render as render_lib
+from envs import datasets, grid, render as render_lib, testing
 from envs import navigation as nav
 from envs.navigation import EMBODIED, FULLY_OBSERVABLE, MODES, PARTIALLY_OBSERVABLE, NavigationEnv
 from envs.visibility import visible_window
@@ -116,7 +116,6 @@ def test_make_params_checks_shapes_and_sets_mode_defaults() -> None:
 def test_make_params_accepts_dataset_tasks_and_default_params_calls_sample_tasks(monkeypatch) -> None:
     """``default_params`` asks ``envs.datasets.sample_tasks`` for 7x7-cell mazes with at least
     15 expert moves (faked here: generating real mazes is the datasets module's business)."""
-    datasets = pytest.importorskip("envs.datasets")
     rng = np.random.default_rng(0)
     calls = []
 
@@ -702,7 +701,6 @@ def test_jit_vmap_and_no_recompilation(mode: str) -> None:
 
 @pytest.mark.parametrize("mode", [FULLY_OBSERVABLE, EMBODIED])  # the partial map is EMBODIED's
 def test_shared_environment_check(mode: str) -> None:
-    testing = pytest.importorskip("envs.testing")
     rng = np.random.default_rng(6)
     env = ENVS[mode]
     params = env.make_params(bank(np.stack([dfs_maze(rng) for _ in range(4)]), rng, embodied=mode == EMBODIED))

@@ -189,8 +189,7 @@ def test_auto_reset_observation_from_state_equals_the_select_path(name: str, kwa
 
 def test_maze_auto_reset_never_generates_levels(monkeypatch) -> None:
     """The real maze env with a level bank in params: auto-resetting steps generate nothing."""
-    navigation = pytest.importorskip("envs.navigation", reason="envs/navigation.py is not written yet")
-    from envs import datasets, maze
+    from envs import datasets, maze, navigation
 
     calls: list[str] = []
     for module, name in [(maze, "wilson_maze"), (maze, "obstacle_map"), (datasets, "sample_tasks"), (datasets, "make_dataset")]:
