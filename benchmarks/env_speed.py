@@ -11,7 +11,7 @@ step's work is dropped by XLA's dead-code elimination. Compile time is measured 
 Beside it, in the same configuration, the same program without the checksum:
 ``steps_per_second_obs_dropped``. XLA then deletes the observation's construction, so this
 is the step as gymnax's and Jumanji's speed figures time it (their random-policy loops
-never read the observation; ``ecosystem.md``). The gap between the two is what building
+never read the observation). The gap between the two is what building
 and reading the observation costs; a policy reads it, so ``steps_per_second`` is the figure
 to plan a training run by.
 
@@ -63,10 +63,10 @@ def observation_checksum(obs: Any) -> jax.Array:
 
 # The random policy's actions and the steps' keys are drawn this many steps at a time, in
 # one call each, not per step: on CPU JAX lowers threefry as a rolled loop of five
-# iterations, and at 4096 environments its per-step calls (a randint for the actions, a
-# split for the keys) took as long as the fully observable maze's step itself. Drawn in
-# blocks, inside the timed program all the same, that step ran 1.26 times as fast
-# (11.4M against 9.2M steps/s, paired in one process on the 2-core AMD EPYC).
+# iterations, and at large batches its per-step calls (a randint for the actions, a split
+# for the keys) cost about as much as the fully observable maze's step itself. Drawn in
+# blocks (inside the timed program all the same), they leave the timed step mostly the
+# environment's own.
 DRAW_BLOCK = 50
 
 

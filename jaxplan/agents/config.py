@@ -1,4 +1,5 @@
-"""The typed, frozen training configuration and the thesis' settings (options.md).
+"""The typed, frozen training configuration and the thesis' settings
+(docs/reference.md#option-agents).
 
 Fields marked static (``pytree_node=False``) fix the program's structure: shapes, loop
 lengths, which environment. The others are pytree leaves, so a sweep can ``jax.vmap``
@@ -105,7 +106,8 @@ class TrainConfig:
 
 
 def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfig:
-    """The thesis' hyperparameters for ``setting`` (options.md), with ``overrides``.
+    """The thesis' hyperparameters for ``setting`` (docs/reference.md#option-agents), with
+    ``overrides``.
 
     corridor-L: 1 env, n_steps 64, batch 256, 10 epochs, gamma 0.99, lambda 1, ent 0,
     clip 0.2, lr 3e-4, 8k / 40k / 100k steps for L = 3 / 10 / 20.
@@ -114,7 +116,7 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     with sb3-contrib's tuned entry (the authors' ``ppo_lstm.yml``): the same plus
     ``normalize: true``, i.e. VecNormalize's observation normalisation and reward scaling.
     MuJoCo tasks (ant, halfcheetah, hopper, humanoid, reacher, swimmer, walker2d): rl-zoo's
-    PPO defaults with observation normalisation ("normalize: true"; options.md): 1 env,
+    PPO defaults with observation normalisation ("normalize: true"): 1 env,
     n_steps 2048, batch 64 (PPO-LSTM: the whole 2048-step sequence), 10 epochs, gamma 0.99,
     lambda 0.95, lr 3e-4, clip 0.2, 1e6 steps.
     (rl-zoo's VecNormalize also scales rewards; only observations are normalised here.)

@@ -1,5 +1,6 @@
 """PPOEM: PPO via Expectation Maximisation (thesis ch. "Option discovery via EM and Policy
-Gradients", sec. "Proximal Policy Optimisation via Expectation Maximisation"; options.md).
+Gradients", sec. "Proximal Policy Optimisation via Expectation Maximisation";
+docs/reference.md#option-agents).
 
 Same networks and rollout as SOAP (the option belief zeta and alpha_t). After the rollout
 a scaled backward pass gives the option posteriors given the whole trajectory:

@@ -5,9 +5,10 @@ trained in one vmapped program (``ctx.run_seeds``). Per-seed metrics: ``return``
 of the last 100 training episodes, the thesis' metric), ``greedy_return`` (greedy
 evaluation after training), ``episodes`` and ``random_return`` (a uniformly random
 policy's mean return over 100 episodes of the same setting, from the seed's own draws: the
-0 of tables.md's normalised score, (score - random) / (best - random)). Extras: the
-learning curve of every seed, throughput (environment steps per second summed over seeds, compile time apart) and the
-full training configuration.
+0 of the normalised score (score - random) / (best - random), thesis
+tab:ppoem/scores_normalised). Extras: the learning curve of every seed, throughput
+(environment steps per second summed over seeds, compile time apart) and the full training
+configuration.
 
 Variants: "default" for every agent; "authors" for PPOC only, as the thesis authors' code
 trains it (``jaxplan.agents.ppoc.PPOCAuthors``).
@@ -194,9 +195,10 @@ def write_artifacts(records: Sequence[Mapping[str, Any]], out_dir: Path, preset_
 
 
 def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: str) -> str:
-    """The runner's table (measured beside published), then normalised scores (tables.md):
-    (score - random) / (best - random) per setting, with this run's random-policy score;
-    measured scores against the best measured agent, published against the best published."""
+    """The runner's table (measured beside published), then normalised scores (thesis,
+    tab:ppoem/scores_normalised): (score - random) / (best - random) per setting, with this
+    run's random-policy score; measured scores against the best measured agent, published
+    against the best published."""
     from jaxplan.runner.bench import generic_table
 
     text = generic_table(list(records), suite, preset_name)
