@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from sb3_corridor import git_commit, run_jax_snippet, write_json  # the script's folder is on sys.path
+from sb3_corridor import PROJECT_PYTHON, git_commit, run_jax_snippet, write_json  # the script's folder is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 SOLVED = 475.0
@@ -62,7 +62,7 @@ def summary(returns: list[float]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--jax-python", default=str(REPO / ".venv" / "bin" / "python"))
+    parser.add_argument("--jax-python", default=PROJECT_PYTHON)
     parser.add_argument("--out", default=str(REPO / "results" / "soap-classic" / "sb3_cartpole.json"))
     args = parser.parse_args(argv)
     if args.seeds < 1:

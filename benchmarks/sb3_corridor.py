@@ -30,6 +30,8 @@ import gymnasium
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+PROJECT_PYTHON = str(REPO / ".venv" / "bin" / "python")  # --jax-python's default: where jaxplan is installed
+# jaxplan.agents.config.CORRIDOR_STEPS, restated: this venv has neither jaxplan nor flax to import it from
 STEPS = {3: 8_000, 10: 40_000, 20: 100_000}
 
 
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--length", type=int, default=10, choices=sorted(STEPS))
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--jax-python", default=str(REPO / ".venv" / "bin" / "python"))
+    parser.add_argument("--jax-python", default=PROJECT_PYTHON)
     parser.add_argument("--out", default=str(REPO / "results" / "soap-corridor" / "sb3_speed.json"))
     args = parser.parse_args(argv)
     total = STEPS[args.length]

@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_corridor import STEPS, NumpyCorridor, git_commit, run_jax_snippet, write_json  # the script's folder is on sys.path
+# the script's folder is on sys.path
+from sb3_corridor import PROJECT_PYTHON, STEPS, NumpyCorridor, git_commit, run_jax_snippet, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lengths", type=int, nargs="+", default=[3, 10, 20], choices=sorted(STEPS))
     parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--jax-python", default=str(REPO / ".venv" / "bin" / "python"))
+    parser.add_argument("--jax-python", default=PROJECT_PYTHON)
     parser.add_argument("--out", default=str(REPO / "results" / "soap-corridor" / "sb3_recurrent_ppo.json"))
     args = parser.parse_args(argv)
     if args.seeds < 1:
