@@ -1,4 +1,5 @@
-"""The one PPO core every agent shares (Stable Baselines 3 semantics, options.md).
+"""The one PPO core every agent shares (Stable Baselines 3 semantics;
+docs/reference.md#option-agents).
 
 A whole run is ``train(key, config, algorithm) -> metrics``, nested ``lax.scan``s:
 
@@ -16,7 +17,7 @@ records per step, how it turns a rollout into training targets, and its loss.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +41,11 @@ def expand_like(x: jax.Array, like: jax.Array) -> jax.Array:
     return x.reshape(x.shape + (1,) * (like.ndim - x.ndim))
 
 
+def complement_like(flag: jax.Array, like: jax.Array) -> jax.Array:
+    """1 - ``flag`` in ``like``'s dtype, broadcast against ``like`` (e.g. not-done masks)."""
+    return 1.0 - expand_like(flag, like).astype(like.dtype)
+
+
 def gae(
     rewards: jax.Array,
     values: jax.Array,
@@ -60,8 +66,8 @@ def gae(
     ``values``/``next_values`` (T, *B, *E): trailing value axes broadcast.
     """
     r = expand_like(rewards, values)
-    not_term = 1.0 - expand_like(terminated, values).astype(values.dtype)
-    not_done = 1.0 - expand_like(done, values).astype(values.dtype)
+    not_term = complement_like(terminated, values)
+    not_done = complement_like(done, values)
     delta = r + gamma * not_term * next_values - values
 
     def backward(next_adv, inputs):
@@ -105,6 +111,12 @@ class Transition:
     memory: PyTree  # the agent's memory when it acted at t (after any reset)
     memory_next: PyTree  # the memory after step t, before any reset
     record: dict[str, jax.Array]  # what the algorithm stored; record["value"] is V(s_t)
+
+
+def trajectory_gae(traj: Transition, next_values: jax.Array, config: TrainConfig) -> tuple[jax.Array, jax.Array]:
+    """``gae`` of a rollout on its recorded values: (advantages, returns)."""
+    return gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
+               config.gamma, config.gae_lambda)
 
 
 class Algorithm:
@@ -206,6 +218,19 @@ def observation_stats(env_state: Any, config: TrainConfig) -> Any:
     return stats_of(find_state(env_state, NormalizeState))
 
 
+class UpdateCarry(NamedTuple):
+    """What one update passes to the next (env leaves batched over the N envs)."""
+
+    params: Params
+    opt_state: Any
+    env_state: Any
+    obs: PyTree  # the observation the next rollout step acts on
+    memory: PyTree  # the agent's memory for that observation
+    first: jax.Array  # (N,) bool: ``obs`` starts an episode
+    episodes: EpisodeBuffer
+    key: jax.Array
+
+
 def _batched(tree: PyTree, n: int) -> PyTree:
     return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
 
@@ -294,11 +319,11 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
         (params, opt_state), info = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, config.n_epochs))
         return params, opt_state, jax.tree.map(jnp.mean, info)
 
-    def update_step(carry, update_index):
-        params, opt_state, env_state, obs, memory, first, episodes, key = carry
-        key, k_roll, k_opt = jax.random.split(key, 3)
+    def update_step(carry: UpdateCarry, update_index):
+        key, k_roll, k_opt = jax.random.split(carry.key, 3)
+        rollout = (carry.params, carry.env_state, carry.obs, carry.memory, carry.first, carry.episodes)
         (params, env_state, obs, memory, first, episodes), traj = jax.lax.scan(
-            rollout_step, (params, env_state, obs, memory, first, episodes), jax.random.split(k_roll, T)
+            rollout_step, rollout, jax.random.split(k_roll, T)
         )
         values = traj.record["value"]
         last_value = value(params, memory, flat(obs))
@@ -309,21 +334,20 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
         progress = progress_remaining(update_index, config)
         lr = config.learning_rate * (progress if config.anneal_lr else 1.0)
         clip = config.clip_range * (progress if config.anneal_clip else 1.0)
-        params, opt_state, info = optimise(params, opt_state, batch, k_opt, lr, clip)
+        params, opt_state, info = optimise(params, carry.opt_state, batch, k_opt, lr, clip)
         out = {"curve_return": episodes.mean(), **info}
-        return (params, opt_state, env_state, obs, memory, first, episodes, key), out
+        return UpdateCarry(params, opt_state, env_state, obs, memory, first, episodes, key), out
 
-    carry = (params, opt_state, env_state, obs, memory0, jnp.ones((N,), bool),
-             EpisodeBuffer.create(config.return_window), key)
-    carry, history = jax.lax.scan(update_step, carry, jnp.arange(n_updates))
-    params, env_state, episodes, key = carry[0], carry[2], carry[6], carry[7]
+    start = UpdateCarry(params, opt_state, env_state, obs, memory0, jnp.ones((N,), bool),
+                        EpisodeBuffer.create(config.return_window), key)
+    final, history = jax.lax.scan(update_step, start, jnp.arange(n_updates))
 
     keep = np.unique(np.linspace(0, n_updates - 1, min(config.curve_points, n_updates)).round().astype(int))
     metrics = {
-        "return": episodes.mean(),
-        "greedy_return": evaluate(params, jax.random.fold_in(key, 1), config, algorithm,
-                                  observation_stats(env_state, config)),
-        "episodes": episodes.count,
+        "return": final.episodes.mean(),
+        "greedy_return": evaluate(final.params, jax.random.fold_in(final.key, 1), config, algorithm,
+                                  observation_stats(final.env_state, config)),
+        "episodes": final.episodes.count,
         "curve_steps": jnp.asarray((keep + 1) * config.rollout_size, jnp.int32),
         "curve_return": history["curve_return"][keep],
     }
@@ -366,8 +390,3 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
     init = (obs, state, memory, jnp.ones((E,), bool), jnp.zeros((E,), jnp.float32))
     (_, _, _, _, total), _ = jax.lax.scan(body, init, jax.random.split(k_steps, steps))
     return total.mean()
-
-
-def make_train(config: TrainConfig, algorithm: Algorithm) -> Callable[[jax.Array], dict[str, jax.Array]]:
-    """``train`` with the config and algorithm bound: ``key -> metrics``."""
-    return lambda key: train(key, config, algorithm)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 from typing import Callable
 
 import jax
@@ -10,17 +9,24 @@ import jax
 from jaxplan.agents import core
 from jaxplan.agents.config import ALGORITHMS, TrainConfig, check_variant
 from jaxplan.agents.core import Algorithm
+from jaxplan.agents.dac import DAC
+from jaxplan.agents.ppo import PPO
+from jaxplan.agents.ppo_lstm import PPOLSTM
+from jaxplan.agents.ppoc import PPOC, PPOCAuthors
+from jaxplan.agents.ppoem import PPOEM
+from jaxplan.agents.soap import SOAP
 from jaxplan.errors import ConfigError
 
-
-_ALGORITHM_CLASSES = {
-    "ppo": "jaxplan.agents.ppo:PPO",
-    "ppoc": "jaxplan.agents.ppoc:PPOC",
-    "soap": "jaxplan.agents.soap:SOAP",
-    "ppoem": "jaxplan.agents.ppoem:PPOEM",
-    "ppo-lstm": "jaxplan.agents.ppo_lstm:PPOLSTM",
-    "dac": "jaxplan.agents.dac:DAC",
-    "ppoc/authors": "jaxplan.agents.ppoc:PPOCAuthors",
+# (algorithm, variant) -> its class; the modules import only the core, so the table lives
+# here, above them.
+ALGORITHM_CLASSES: dict[tuple[str, str], type[Algorithm]] = {
+    ("ppo", "default"): PPO,
+    ("ppoc", "default"): PPOC,
+    ("ppoc", "authors"): PPOCAuthors,
+    ("soap", "default"): SOAP,
+    ("ppoem", "default"): PPOEM,
+    ("ppo-lstm", "default"): PPOLSTM,
+    ("dac", "default"): DAC,
 }
 
 
@@ -30,8 +36,7 @@ def get_algorithm(name: str, variant: str = "default") -> Algorithm:
     if name not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {name!r}; allowed: {', '.join(ALGORITHMS)}")
     check_variant(name, variant)
-    module_name, class_name = _ALGORITHM_CLASSES[name if variant == "default" else f"{name}/{variant}"].split(":")
-    return getattr(importlib.import_module(module_name), class_name)()
+    return ALGORITHM_CLASSES[name, variant]()
 
 
 def train(key: jax.Array, config: TrainConfig) -> dict[str, jax.Array]:
@@ -40,6 +45,7 @@ def train(key: jax.Array, config: TrainConfig) -> dict[str, jax.Array]:
 
 
 def make_train(config: TrainConfig) -> Callable[[jax.Array], dict[str, jax.Array]]:
+    """``train`` with ``config`` checked and its algorithm bound: ``key -> metrics``."""
     config.validate()
     algorithm = get_algorithm(config.algorithm, config.variant)
     return lambda key: core.train(key, config, algorithm)
