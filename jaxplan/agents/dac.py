@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
-from jaxplan.agents.core import Transition, gae, normalize, ppo_clip_objective
+from jaxplan.agents.core import Transition, normalize, ppo_clip_objective, trajectory_gae
 from jaxplan.agents.ppoc import OptionCriticAgent, _pick, option_choice_probs, option_critic_forward, option_critic_init
 
 
@@ -50,8 +50,7 @@ class DAC(OptionCriticAgent):
         return jnp.stack([v_high, v_high])  # z_t not drawn yet: Q's expectation for both
 
     def prepare(self, traj: Transition, next_values, config):
-        adv, ret = gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        adv, ret = trajectory_gae(traj, next_values, config)
         rec = traj.record
         return {"obs": traj.obs, "action": traj.action, "logp": rec["logp"], "option_logp": rec["option_logp"],
                 "option": rec["option"], "prev_option": rec["prev_option"], "start": rec["start"],

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
 from jaxplan.agents.config import TrainConfig
-from jaxplan.agents.core import Algorithm, Transition, gae, normalize, ppo_clip_objective
+from jaxplan.agents.core import Algorithm, Transition, normalize, ppo_clip_objective, trajectory_gae
 from jaxplan.agents.networks import ActionSpec, Params
 
 
@@ -54,8 +54,7 @@ class PPO(Algorithm):
         return state_value(params, obs)
 
     def prepare(self, traj: Transition, next_values, config):
-        adv, ret = gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        adv, ret = trajectory_gae(traj, next_values, config)
         return {"obs": traj.obs, "action": traj.action, "logp": traj.record["logp"], "adv": adv, "ret": ret}
 
     def loss(self, params, batch, config, spec, clip):

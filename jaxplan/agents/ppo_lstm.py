@@ -1,6 +1,6 @@
 """PPO-LSTM: recurrent PPO (sb3-contrib RecurrentPPO's MlpLstmPolicy, as the thesis' runs
 configure it: ``lstm_hidden_size=64, enable_critic_lstm=True, net_arch=dict(pi=[64],
-vf=[64]), activation_fn=ReLU, ortho_init=False``; options.md).
+vf=[64]), activation_fn=ReLU, ortho_init=False``; docs/reference.md#option-agents).
 
 Separate actor and critic LSTMs (64 each) on the flattened observation, each followed by
 one 64-unit ReLU layer and a linear head (PyTorch default init). The hidden states reset
@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
-from jaxplan.agents.core import Algorithm, Transition, gae, normalize, ppo_clip_objective
+from jaxplan.agents.core import Algorithm, Transition, normalize, ppo_clip_objective, trajectory_gae
 from jaxplan.agents.networks import Params
 
 
@@ -63,8 +63,7 @@ class PPOLSTM(Algorithm):
         return nn.dense(params["value"], jax.nn.relu(nn.dense(params["vf_fc"], h)))[0]
 
     def prepare(self, traj: Transition, next_values, config):
-        adv, ret = gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        adv, ret = trajectory_gae(traj, next_values, config)
         return {"obs": traj.obs, "action": traj.action, "logp": traj.record["logp"], "adv": adv, "ret": ret,
                 "first": traj.first, "memory": traj.memory}
 

@@ -1,5 +1,5 @@
 """PPOC: the Option-Critic architecture trained with PPO (Klissarov et al. 2017; thesis
-sec. "Option-Critic architecture"; options.md).
+sec. "Option-Critic architecture"; docs/reference.md#option-agents).
 
 Heads on a policy MLP (2 x 64 tanh): intra-option policies pi(a|s,z) (Linear(-> O A)),
 the policy over options pi_Omega(z|s) and terminations beta(s,z) = sigmoid(.); the value
@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
-from jaxplan.agents.core import Algorithm, Transition, expand_like, gae, normalize, ppo_clip_objective
+from jaxplan.agents.core import Algorithm, Transition, expand_like, normalize, ppo_clip_objective, trajectory_gae
 from jaxplan.agents.networks import ActionSpec, Params
 from jaxplan.agents.soap import option_gae
 
@@ -75,6 +75,12 @@ def option_choice_probs(termination: jax.Array, option_policy: jax.Array, prev_o
     return (1.0 - b) * stay + b * option_policy
 
 
+def option_memory(option: jax.Array, start: bool) -> dict[str, jax.Array]:
+    """The memory of an agent that carries one sampled option: the option carried into
+    the next step and whether that step starts an episode (then the option is not used)."""
+    return {"option": jnp.asarray(option, jnp.int32), "start": jnp.asarray(start, bool)}
+
+
 def termination_advantage(q: jax.Array, option_policy: jax.Array, prev_option: jax.Array, margin: float | jax.Array) -> jax.Array:
     """Detached Q(s, z_prev) - sum_z pi_Omega(z|s) Q(s, z) + margin (no gradient to Q or pi_Omega)."""
     advantage = _pick(q, prev_option) - jnp.sum(option_policy * q, axis=-1) + margin
@@ -97,11 +103,16 @@ class OptionCriticAgent(Algorithm):
         return option_critic_init(key, obs_dim, spec, config)
 
     def initial_memory(self, config, spec):
-        return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
+        return option_memory(0, True)
 
-    def _choose(self, params, memory, obs, key, config, spec, greedy):
+    def _forward(self, params, memory, obs, config, spec):
+        """(action dists, P(. | s, z_prev), Q(s, .)) for one env."""
         dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
+        return dist, probs, q
+
+    def _choose(self, params, memory, obs, key, config, spec, greedy):
+        dist, probs, q = self._forward(params, memory, obs, config, spec)
         k_option, k_action = jax.random.split(key)
         if greedy:
             option = jnp.argmax(probs).astype(jnp.int32)
@@ -112,8 +123,7 @@ class OptionCriticAgent(Algorithm):
         logp = nn.log_prob(params["head"], dist, action, spec)[option]
         record = {"logp": logp, "option": option, "prev_option": memory["option"], "start": memory["start"],
                   "option_logp": jnp.log(probs[option])}
-        memory_next = {"option": option, "start": jnp.zeros((), bool)}
-        return action, memory_next, record, probs, q
+        return action, option_memory(option, False), record, probs, q
 
     def act(self, params, memory, obs, key, config, spec, greedy):
         action, memory_next, record, _, q = self._choose(params, memory, obs, key, config, spec, greedy)
@@ -122,8 +132,7 @@ class OptionCriticAgent(Algorithm):
 
     def value(self, params, memory, obs, config, spec):
         """E_{z ~ P(.|s, z_prev)} Q(s, z): the value before the option is drawn."""
-        _, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
-        probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
+        _, probs, q = self._forward(params, memory, obs, config, spec)
         return jnp.sum(probs * q)
 
 
@@ -131,8 +140,7 @@ class PPOC(OptionCriticAgent):
     name = "ppoc"
 
     def prepare(self, traj: Transition, next_values, config):
-        adv, ret = gae(traj.reward, traj.record["value"], next_values, traj.terminated, traj.done,
-                       config.gamma, config.gae_lambda)
+        adv, ret = trajectory_gae(traj, next_values, config)
         rec = traj.record
         return {"obs": traj.obs, "action": traj.action, "logp": rec["logp"], "option": rec["option"],
                 "prev_option": rec["prev_option"], "start": rec["start"], "adv": adv, "ret": ret}
@@ -217,7 +225,8 @@ def switch_mixed_gae(
 
 class PPOCAuthors(Algorithm):
     """PPOC as the SOAP authors' public repository trains it (its ``ppoc`` package), which
-    departs from the Option-Critic form of ``PPOC`` above (options.md) in four ways:
+    departs from the Option-Critic form of ``PPOC`` above (docs/reference.md#option-agents)
+    in four ways:
 
     - one switch probability b(s_t) per state, not a termination per option, applied after
       acting: z_{t+1} = z_t with probability 1 - b(s_t), else z_{t+1} ~ pi_Omega(.|s_t);
@@ -237,7 +246,7 @@ class PPOCAuthors(Algorithm):
         return authors_init(key, obs_dim, spec, config)
 
     def initial_memory(self, config, spec):
-        return {"option": jnp.zeros((), jnp.int32), "start": jnp.ones((), bool)}
+        return option_memory(0, True)
 
     def act(self, params, memory, obs, key, config, spec, greedy):
         dist, log_option_policy, switch, q = authors_forward(params, obs, spec, config.n_options)
@@ -255,7 +264,7 @@ class PPOCAuthors(Algorithm):
         option_next = jnp.where(switched, draw(k_next), option)
         record = {"value": q, "logp": logp, "option": option, "switch": b,
                   "option_policy": jnp.exp(log_option_policy)}
-        return action, {"option": option_next, "start": jnp.zeros((), bool)}, record
+        return action, option_memory(option_next, False), record
 
     def value(self, params, memory, obs, config, spec):
         return authors_forward(params, obs, spec, config.n_options)[3]

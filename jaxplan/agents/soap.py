@@ -1,5 +1,5 @@
 """SOAP: Sequential Option Advantage Propagation (thesis ch. "Option discovery via EM and
-Policy Gradients", sec. "Sequential Option Advantage Propagation"; options.md).
+Policy Gradients", sec. "Sequential Option Advantage Propagation"; docs/reference.md#option-agents).
 
 The agent keeps a belief zeta_t(z) = p(z_t | s_0:t, a_0:t-1) over O options instead of a
 sampled option. With the joint option policy p_ij = pi(a_t | s_t, i) T(j | i, s_t, a_t):
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from jaxplan.agents import networks as nn
 from jaxplan.agents.config import TrainConfig
-from jaxplan.agents.core import Algorithm, Transition, expand_like, normalize
+from jaxplan.agents.core import Algorithm, Transition, complement_like, expand_like, normalize
 from jaxplan.agents.networks import ActionSpec, Params
 
 TRANSITION_EPS = 1e-8
@@ -110,8 +110,8 @@ def option_gae(
     posterior p(j|i, tau) for PPOEM. Returns (A (T,*B,O), R, delta (T,*B,O,O)).
     """
     r = expand_like(rewards, values)
-    not_term = 1.0 - expand_like(terminated, values).astype(values.dtype)
-    not_done = 1.0 - expand_like(done, values).astype(values.dtype)
+    not_term = complement_like(terminated, values)
+    not_done = complement_like(done, values)
     bootstrap = r + gamma * not_term * next_values  # (T, *B, O) over j
 
     def backward(next_adv, inputs):
@@ -138,7 +138,7 @@ def generalised_option_advantage(
 
     Shapes: advantages/zeta (T,*B,O), p (T,*B,O,O), alpha/done (T,*B). Returns G (T,*B,O).
     """
-    not_done = 1.0 - expand_like(done, advantages).astype(advantages.dtype)
+    not_done = complement_like(done, advantages)
 
     def backward(next_utility, inputs):
         a, z, pm, al, nd = inputs
