@@ -3,8 +3,8 @@
 On the CPU backend a configuration that makes progress keeps the CPU busy (compiling,
 running, writing). A process that uses almost no CPU for minutes is deadlocked: with
 jaxlib 0.10.2, batched LAPACK Cholesky factorisations can leave every thread of XLA:CPU's
-intra-op pool waiting for work it queued on that same pool (README, "Known hang on small
-CPUs"). The watchdog then prints one line saying which configuration stopped and exits
+intra-op pool waiting for work it queued on that same pool (results/env-speed/NOTES.md,
+"Known hang on small CPUs"). The watchdog then prints one line saying which configuration stopped and exits
 with status ``EXIT_IDLE``; finished configurations are already in the partial file, so
 rerunning the command resumes after them. It is off on accelerators, where the host
 legitimately waits while the device computes.
@@ -95,7 +95,7 @@ def exit_idle(where: str) -> Callable[[str, float, float], None]:
 
     def on_idle(doing: str, cpu_s: float, idle_s: float) -> None:
         print(f"jaxplan: error: no progress in {where} {doing}: {cpu_s:.1f} s of CPU in the last {idle_s:.0f} s, so the "
-              f"process looks deadlocked (README, \"Known hang on small CPUs\"); finished configurations are kept, "
+              f"process looks deadlocked (results/env-speed/NOTES.md, \"Known hang on small CPUs\"); finished configurations are kept, "
               f"rerun the same command to resume, or set {IDLE_LIMIT_ENV}=0 to wait regardless", file=sys.stderr,
               flush=True)
         os._exit(EXIT_IDLE)
