@@ -1,7 +1,8 @@
 """Grid moves shared by the maze environments, the oracles and the planners.
 
-Actions as (drow, dcol), index 8 is ``done`` (planners.md):
-(1,0), (1,1), (0,1), (-1,1), (-1,0), (-1,-1), (0,-1), (1,-1), done = (0,0).
+Actions as (drow, dcol), index 8 is ``done`` (``jaxplan.kernels.grid.GRID_MOVES``, the one
+list; docs/reference.md#planners): (1,0), (1,1), (0,1), (-1,1), (-1,0), (-1,-1), (0,-1),
+(1,-1), done = (0,0).
 A diagonal move is legal only if the destination is free and at least one of the two
 orthogonal neighbours it cuts past is free (the corner rule). Cost: Euclidean length.
 Wall maps are bool arrays, True = wall; cells outside the map count as walls.
@@ -16,10 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplan.kernels import grid_value_iteration
+from jaxplan.kernels.grid import GRID_MOVES, moves_to_motion
 
-MOVES = np.array(
-    [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (0, 0)], dtype=np.int32
-)
+# GRID_MOVES as an int32 (9, 2) array, done (None there) as the zero move.
+MOVES = np.array([(0, 0) if move is None else move for move in GRID_MOVES], dtype=np.int32)
 NUM_MOVES = 8  # translations; MOVES[8] is done
 DONE = 8
 NUM_ACTIONS = 9
@@ -53,22 +54,14 @@ def legal_moves(walls: jax.Array) -> jax.Array:
 
 
 def is_legal(walls: jax.Array, pos: jax.Array, action: jax.Array) -> jax.Array:
-    """Scalar version of ``legal_moves`` for one cell (jit/vmap friendly)."""
+    """``legal_moves`` read at one cell (jit/vmap friendly); False for a cell off the map."""
     walls = jnp.asarray(walls, bool)
     H, W = walls.shape
-    d = jnp.asarray(MOVES)[action]
-
-    def free_at(p):
-        inside = (p[0] >= 0) & (p[0] < H) & (p[1] >= 0) & (p[1] < W)
-        return inside & ~walls[jnp.clip(p[0], 0, H - 1), jnp.clip(p[1], 0, W - 1)]
-
-    dest_ok = free_at(pos + d) & free_at(pos)
-    diagonal = (d[0] != 0) & (d[1] != 0)
-    corner_ok = free_at(pos + jnp.array([1, 0]) * d) | free_at(pos + jnp.array([0, 1]) * d)
-    return dest_ok & (~diagonal | corner_ok)
+    inside = (pos[0] >= 0) & (pos[0] < H) & (pos[1] >= 0) & (pos[1] < W)
+    return inside & legal_moves(walls)[action, jnp.clip(pos[0], 0, H - 1), jnp.clip(pos[1], 0, W - 1)]
 
 
-# Embodied navigation (planners.md): pose (o, row, col), o indexes the direction list
+# Embodied navigation (docs/reference.md#planners): pose (o, row, col), o indexes the direction list
 # MOVES[:8] (45 degrees apart). Actions: forward (move by MOVES[o]), backward (move by
 # -MOVES[o]; the reference disables it, so environments make it configurable), turn right
 # (o - 1 mod 8), turn left (o + 1 mod 8), done. Moves obey the corner rule above.
@@ -108,14 +101,6 @@ _REACHABLE = UNREACHABLE_REWARD / 2  # values above this are finite path costs
 OPTIMAL_COST_TOLERANCE = 1e-3  # float tie tolerance on Euclidean path costs
 
 
-def grid_motion_kernels() -> np.ndarray:
-    """(9, 3, 3) one-hot kernels: P(d | a) = 1 iff d = MOVES[a] (all zero for done)."""
-    motion = np.zeros((NUM_ACTIONS, 3, 3), np.float32)
-    for a, (dr, dc) in enumerate(MOVES[:NUM_MOVES]):
-        motion[a, 1 + dr, 1 + dc] = 1.0
-    return motion
-
-
 def _target_mask(shape: tuple[int, ...], target: jax.Array) -> jax.Array:
     target = jnp.asarray(target, jnp.int32)
     return jnp.zeros(shape, bool).at[target[0], target[1]].set(True)
@@ -133,7 +118,7 @@ def _shortest_path_vi(available: jax.Array, action_costs: jax.Array, target: jax
     reward = jnp.where(available, -action_costs, UNREACHABLE_REWARD)
     reward = reward.at[DONE].set(jnp.where(available[DONE] & at_target, 0.0, UNREACHABLE_REWARD))
     V, _ = grid_value_iteration(
-        jnp.asarray(grid_motion_kernels()), available, reward.astype(jnp.float32), 1.0,
+        moves_to_motion(GRID_MOVES), available, reward.astype(jnp.float32), 1.0,
         iterations=None, terminal_action=DONE,
         v0=jnp.full((H, W), UNREACHABLE_REWARD, jnp.float32),
     )

@@ -13,7 +13,7 @@ from hypothesis import given, settings, strategies as st
 from envs import datasets, grid
 from envs.maze import wilson_maze
 from envs.navigation import NavigationEnv
-from jaxplan.kernels import grid_value_iteration
+from jaxplan.kernels import GRID_MOVES, grid_value_iteration, moves_to_motion
 from jaxplan.planners import losses as L
 from jaxplan.planners.data import make_samples
 from jaxplan.planners.models import CALVIN, GPPN, VIN, make_model
@@ -351,7 +351,7 @@ def oracle_params(embodied: bool, wall_channel: int, target_channel: int, channe
         true[grid.EMBODIED_BACKWARD, range(O), range(O), 1, 1] = 1.0
         true[grid.EMBODIED_DONE, range(O), range(O), 1, 1] = 1.0
     else:
-        true = grid.grid_motion_kernels()
+        true = np.array(moves_to_motion(GRID_MOVES))
         true[grid.DONE, 1, 1] = 1.0
     w = np.where(true > 0, 10.0, -10.0).astype(np.float32)  # softmax(10 w) is one-hot
     r = np.where(true > 0, -0.01, 0.0).astype(np.float32)
