@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import Any, Generic, TypeVar
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
@@ -92,7 +91,3 @@ class Environment(Generic[TState, TParams]):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
-
-
-def as_bool(x: Any) -> jax.Array:
-    return jnp.asarray(x, dtype=jnp.bool_)
