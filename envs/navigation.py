@@ -1,4 +1,4 @@
-"""Grid navigation (the thesis' 2D maze task, planners.md "Grid task"), three modes.
+"""Grid navigation (the thesis' 2D maze task, docs/reference.md#planners), three modes.
 
 - ``"fully-observable"``: 9 actions (``envs.grid.MOVES``, done = 8, corner rule); the map
   has channels [wall, target one-hot].
@@ -13,43 +13,29 @@
 
 Observation: ``{"map": float32 (H, W, C), "pose": int32 (2,) = (r, c) or (3,) = (o, r, c)}``.
 
-Episode end (planners.md): ``terminated`` on done (success, reward +1, iff the agent's
-cell is the target; orientation is ignored), on an illegal move (into a wall, off the map,
-across a blocked corner; the agent does not move), on a disabled action (backward while
-``backward_enabled`` is False, as in the reference; the agent does not move), and on a
-loop; ``truncated`` when ``max_steps`` steps have been taken without termination. Reward 0
+Episode end (docs/reference.md#planners): ``terminated`` on done (success, reward +1, iff
+the agent's cell is the target; orientation is ignored), on an illegal move (into a wall,
+off the map, across a blocked corner; the agent does not move), on a disabled action
+(backward while ``backward_enabled`` is False, as in the reference; the agent does not
+move), and on a loop; ``truncated`` when ``max_steps`` steps have been taken without termination. Reward 0
 otherwise. Out-of-range action indices count as illegal moves.
 
-Loop (``loop_rule``, planners.md "a loop (the same pose sequence repeating)"):
-
-- ``"repeat"`` (default; the CALVIN reference's ``check_repeat`` with offset 5): after a
-  move or turn to pose p_n (path p_0..p_n, p_0 the start), let r >= 5 be the smallest
-  distance with p_{n-r} = p_n; a loop when the path has more than 10 poses, such an r
-  exists, and the last r poses equal the r before them (p_{n-j} = p_{n-r-j}, j < r): the
-  agent has gone round the same cycle twice (an oscillation of period q < 5 is caught once
-  it has run 2 r steps, r the first multiple of q >= 5). A planner that warm-starts its
-  value map can leave a pose it revisits, so a single revisit does not end the episode.
-  State: ``RepeatState``, the last (max_steps + 1) // 2 + 1 pose indices o*H*W + r*W + c
-  and a run counter per distance, updated elementwise each step (``repeat_step``).
-- ``"revisit"`` (cheaper, stricter): the agent arrives at a pose it has occupied before
-  without any new cell having been seen since that visit (the observation is then the one
-  at that visit). Fully observable: any revisit. State: one bit per pose, the poses visited
-  since a new cell was last seen, O(8 H W) bits.
+Loop rules (``loop_rule``: "repeat", the default, or "revisit"): ``envs.loop_rule``.
 
 ``info["failure"]`` codes (``FAILURE_*``): 0 none (running or success), 1 done away from
 the target, 2 illegal move, 3 disabled action, 4 loop, 5 time limit (truncated).
 
 Levels come from a bank in the params (walls, start, target per level); reset draws one
-uniformly with its key: a gather, no maze generation inside reset or step.
+uniformly with its key (``envs.hashing.draw_index``): a gather, no maze generation inside
+reset or step.
 
 Speed: the wall map is also kept bit-packed (one uint32 per padded row, so W + 2R <= 32,
-``envs.visibility.pack_rows``), and so is the seen map in the state; a move reads two row
-words, the view five, and everything else is elementwise on a few words per env. The fully
+``envs.bits``), and so is the seen map in the state; a move reads two row words, the view five, and everything else is elementwise on a few words per env. The fully
 observable map of each level is built once in the params (``maps``), so an observation is
 one row copy, and the step declares that it ignores its key (``step_uses_key = False``), so
 auto-reset skips a key split per env and step. An auto-reset keeps the "repeat" rule's
 buffers (``reset_reusing``, ``repeat_restart``) instead of selecting fresh ones, which
-rewrote about 430 bytes per env and step.
+would rewrite them per env and step.
 """
 
 from __future__ import annotations
@@ -63,16 +49,23 @@ import numpy as np
 from flax import struct
 
 from envs import grid, render as render_lib
+from envs.bits import ROW_BITS, pack_rows, unpack_rows, word_bit
 from envs.core import EnvParams, Environment
-from envs.spaces import Box, Dict, Discrete
-from envs.visibility import (
-    DEFAULT_RADIUS,
-    DEFAULT_RULE,
-    ROW_BITS,
-    checked_rule,
-    pack_rows,
-    window_visibility_rows,
+from envs.hashing import draw_index
+from envs.loop_rule import (  # LOOP_RULES, REPEAT_OFFSET, repeat_*: importable from here too
+    LOOP_RULES,
+    REPEAT_OFFSET,
+    RepeatState,
+    checked_loop_rule,
+    pose_bit_set,
+    repeat_restart,
+    repeat_sizes,
+    repeat_start,
+    repeat_step,
+    revisit_step,
 )
+from envs.spaces import Box, Dict, Discrete
+from envs.visibility import DEFAULT_RADIUS, DEFAULT_RULE, checked_rule, window_visibility_rows
 from jaxplan.errors import ConfigError
 
 FULLY_OBSERVABLE = "fully-observable"
@@ -88,141 +81,7 @@ FAILURE_LOOP = 4
 FAILURE_TIME_LIMIT = 5
 FAILURE_NAMES = ("none", "false_done", "illegal_move", "disabled_action", "loop", "time_limit")
 
-LOOP_RULES = ("repeat", "revisit")
-REPEAT_OFFSET = 5  # check_repeat's offset: cycles shorter than this are caught as multiples
-
 DEFAULT_MAX_STEPS = {FULLY_OBSERVABLE: 200, PARTIALLY_OBSERVABLE: 500, EMBODIED: 500}
-
-
-def _mix32(x: jax.Array) -> jax.Array:
-    """A 32-bit integer finaliser (xor-shift-multiply, "lowbias32"): a bijection of uint32
-    whose output bits each depend on all input bits."""
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
-
-
-def draw_index(key: jax.Array, n: int) -> jax.Array:
-    """An index in [0, n) from a PRNG key, by hashing the key's bits (int32 scalar).
-
-    The key's data (already the output of JAX's generator when it comes from ``split`` or
-    ``fold_in``) is folded through ``_mix32`` and reduced modulo n (bias <= n / 2**32).
-    This costs a few integer ops instead of a threefry evaluation (``randint``'s two
-    threefry draws took about 40% of an auto-reset step of the fully observable env).
-    Keys made by ``jax.random.key(i)`` for consecutive seeds still give well-mixed indices.
-    """
-    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    words = jnp.asarray(data).astype(jnp.uint32).reshape(-1)
-    h = jnp.uint32(0x9E3779B9)
-    for i in range(words.shape[0]):
-        h = _mix32(h ^ words[i])
-    return (h % jnp.uint32(n)).astype(jnp.int32)
-
-
-def _bit(word: jax.Array, index: jax.Array) -> jax.Array:
-    """Bit ``index`` of a uint32 word, as bool."""
-    return (jnp.right_shift(word, jnp.asarray(index).astype(jnp.uint32)) & jnp.uint32(1)) != 0
-
-
-def repeat_sizes(max_steps: int, poses: int) -> tuple[int, Any, Any, Any]:
-    """Buffer length M and dtypes (poses, runs, times) of the "repeat" rule's state.
-
-    A loop needs 2 r <= n + 1 <= max_steps + 1, so only distances r <= M = (max_steps + 1) // 2
-    matter (M >= REPEAT_OFFSET so that p_{n - offset} is always in the buffer). Poses are
-    stored as uint8 when they fit (``repeat_start`` fills the buffer with ``poses``), else int16; run counters
-    saturate at M; times are uint8 / int16 / int32 with the dtype's maximum meaning "never"."""
-    M = max((max_steps + 1) // 2, REPEAT_OFFSET)
-    pose_dtype = jnp.uint8 if poses < 255 else jnp.int16
-    run_dtype = jnp.uint8 if M < 255 else jnp.int16
-    time_dtype = jnp.uint8 if max_steps < 255 else jnp.int16 if max_steps < 2**15 - 1 else jnp.int32
-    return M, pose_dtype, run_dtype, time_dtype
-
-
-@struct.dataclass
-class RepeatState:
-    """The "repeat" loop rule's state after the path p_0..p_n (``repeat_start``, ``repeat_step``).
-
-    head: p_n; recent: (M,) p_{n-j} at index j - 1 (j = 1..M), newest first; runs: (M,)
-    runs[j - 1] = min(M, number of consecutive i >= 0 with p_{n-i} = p_{n-j-i}), i.e. the
-    Z-function of the reversed path, capped; latest: (poses,) for each pose the latest
-    t <= n - offset with p_t = pose (dtype max: none), or None (``repeat_start``).
-
-    Entries the path has not reached (``recent`` at j > n, ``latest`` of a pose not yet
-    seen offset steps back) may hold anything (``repeat_start`` fills them, ``repeat_restart``
-    keeps an old path's), so an auto-reset need not rewrite them; ``repeat_step`` gives the
-    same flags either way:
-    a stale pose at j > n can only be the nearest match r if no p_{n-j} with j <= n is,
-    and then 2 r <= n + 1 fails; it can raise runs[j] only along an unbroken run that
-    already compares all of the path back to p_0, n - j + 1 >= j poses when 2 j <= n + 1,
-    so runs[j] >= j holds anyway; a stale time in ``latest`` is taken only at distances
-    r >= offset, where p_{n-r} = p_n would have rewritten it, so runs[r] = 0 < r. (While
-    n < offset the step writes latest[``recent``[offset - 1]] = n - offset: the sentinel
-    ``poses`` is dropped, a stale pose gets a negative time, which gives r > n, or, wrapped
-    to uint8, r < 0 or "never".)"""
-
-    head: jax.Array
-    recent: jax.Array
-    runs: jax.Array
-    latest: Optional[jax.Array] = None
-
-
-def repeat_start(index: jax.Array, max_steps: int, poses: int, table: Optional[bool] = None) -> RepeatState:
-    """The state of the path p_0 = ``index`` (a pose index in [0, poses)).
-
-    ``table``: keep ``latest`` (one time per pose) to find r with a gather, or find r with a
-    min over ``recent``. Default: the table when poses <= 4 (M + 1) (the 2D 15x15 mazes; the
-    embodied mazes' 8 x 225 poses take the min)."""
-    M, pose_dtype, run_dtype, time_dtype = repeat_sizes(max_steps, poses)
-    head = jnp.asarray(index).astype(pose_dtype)
-    never = jnp.iinfo(time_dtype).max
-    if table is None:
-        table = poses <= 4 * (M + 1)
-    latest = jnp.full((poses,), never, time_dtype) if table else None
-    return RepeatState(head, jnp.full((M,), poses, pose_dtype), jnp.zeros((M,), run_dtype), latest)
-
-
-def repeat_restart(state: RepeatState, index: jax.Array) -> RepeatState:
-    """The state of the path p_0 = ``index``, reusing ``state``'s buffers: ``repeat_step``
-    then gives what it gives after ``repeat_start(index, ...)`` of the same sizes, since
-    what the old path left in them cannot change a flag (``RepeatState``). An auto-reset that keeps
-    the buffers skips rewriting them (``NavigationEnv.reset_reusing``)."""
-    return state.replace(head=jnp.asarray(index).astype(state.head.dtype))
-
-
-def repeat_step(state: RepeatState, index: jax.Array, n: jax.Array, offset: int = REPEAT_OFFSET) -> tuple[RepeatState, jax.Array]:
-    """Append p_n = ``index`` to the path; also say if the "repeat" rule holds at n.
-
-    The rule (module docstring): with r >= offset the smallest distance such that
-    p_{n-r} = p_n, true iff n + 1 > 2 offset, such an r exists, 2 r <= n + 1, and
-    p_{n-j} = p_{n-r-j} for j < r. Incremental, O(M) elementwise work: r = n - latest[p_n]
-    (latest is updated with p_{n-offset}, read off ``recent``; without the table, a min over
-    ``recent``), and the last condition is runs[r] >= r, where runs is the Z-function of the
-    reversed path, which a new pose updates elementwise: runs'[r] = runs[r] + 1 if
-    p_n = p_{n-r} else 0. (A buffer of the path indexed by time, searched and shifted each
-    step, did the same with two reductions and a dynamic slice; it made the fully observable
-    env's auto-reset step about 1.5 times slower.)
-    """
-    M = state.runs.shape[0]
-    n = jnp.asarray(n, jnp.int32)
-    p = jnp.asarray(index).astype(state.recent.dtype)
-    recent = jnp.concatenate([state.head[None], state.recent[:-1]])  # p_{n-j} at j - 1
-    match = recent == p
-    runs = jnp.where(match, jnp.minimum(state.runs, M - 1) + 1, 0).astype(state.runs.dtype)
-    if state.latest is None:  # the nearest earlier p_n at distance >= offset: a min over the buffer
-        distance = jnp.arange(1, M + 1)
-        r = jnp.min(jnp.where(match & (distance >= offset), distance, M + 1))
-        found = r <= M
-        latest = None
-    else:
-        lagged = recent[offset - 1].astype(jnp.int32)  # p_{n - offset} (n < offset: see RepeatState)
-        latest = state.latest.at[lagged].set(jnp.asarray(n - offset).astype(state.latest.dtype), mode="drop")
-        last = latest[jnp.asarray(index, jnp.int32)].astype(jnp.int32)
-        r = n - last
-        found = (last != jnp.iinfo(state.latest.dtype).max) & (r >= offset)
-    periodic = runs[jnp.clip(r - 1, 0, M - 1)].astype(jnp.int32) >= r
-    return RepeatState(p, recent, runs, latest), (n + 1 > 2 * offset) & found & (2 * r <= n + 1) & periodic
 
 
 @struct.dataclass(kw_only=True)
@@ -231,13 +90,13 @@ class NavigationParams(EnvParams):
 
     walls (N, H, W) bool (True = wall); start (N, 2) = (r, c), or (N, 3) = (o, r, c) in
     embodied mode; target (N, 2); wall_rows (N, H + 2R) uint32, the same walls padded by R
-    wall cells and bit-packed (``envs.visibility.pack_rows``; moves and views read these);
+    wall cells and bit-packed (``envs.bits.pack_rows``; moves and views read these);
     maps (N, H, W, 2) float32, fully observable mode only, each level's observation map
     [wall, target one-hot], built once so that an observation is one row copy
     (``NavigationEnv.get_obs``). Change levels through ``make_params``, not
     ``replace(walls=...)``. Static: ``max_steps``
     (from EnvParams), ``view_radius`` R, ``backward_enabled`` (embodied), ``loop_detection``,
-    ``loop_rule`` (``LOOP_RULES``, module docstring), ``visibility`` (``envs.visibility``
+    ``loop_rule`` (``LOOP_RULES``, ``envs.loop_rule``), ``visibility`` (``envs.visibility``
     ``VISIBILITY_RULES``).
     """
 
@@ -336,7 +195,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             )
         if view_radius < 1:
             raise ValueError(f"view_radius must be >= 1, got {view_radius}")
-        self._checked_loop_rule(loop_rule)
+        checked_loop_rule(loop_rule)
         visibility = checked_rule(self.visibility if visibility is None else visibility, view_radius)
         steps = int(DEFAULT_MAX_STEPS[self.mode] if max_steps is None else max_steps)
         poses = (grid.NUM_ORIENTATIONS if self.embodied else 1) * walls.shape[1] * walls.shape[2]
@@ -382,37 +241,26 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
     def _num_words(self, H: int, W: int) -> int:
         return -(-self._num_poses(H, W) // ROW_BITS)
 
-    @staticmethod
-    def _checked_loop_rule(rule: str) -> str:
-        """``rule`` if it is one of ``LOOP_RULES`` (checked where it is used too: params changed
-        with ``replace(loop_rule=...)``, as ``envs.registry.make`` does, skip ``make_params``)."""
-        if rule not in LOOP_RULES:
-            raise ConfigError(f"unknown loop_rule {rule!r}; allowed: {', '.join(LOOP_RULES)}")
-        return rule
-
     def _pose_index(self, pose: jax.Array, H: int, W: int) -> jax.Array:
         """Bit index o*H*W + r*W + c of a pose in the visited set (o = 0 in the 2D modes)."""
         index = pose[-2] * W + pose[-1]
         return index + pose[0] * (H * W) if self.embodied else index
 
     def _pose_bits(self, pose: jax.Array, H: int, W: int) -> jax.Array:
-        """The visited bit set {pose}, uint32 words, built elementwise (no scatter)."""
-        index = self._pose_index(pose, H, W)
-        mask = jnp.left_shift(jnp.uint32(1), (index % ROW_BITS).astype(jnp.uint32))
-        words = jnp.arange(self._num_words(H, W), dtype=index.dtype)
-        return jnp.where(words == index // ROW_BITS, mask, jnp.uint32(0))
+        """The visited bit set {pose} (``envs.loop_rule.pose_bit_set``)."""
+        return pose_bit_set(self._pose_index(pose, H, W), self._num_words(H, W))
 
     @staticmethod
     def _is_legal(params: NavigationParams, level: jax.Array, pos: jax.Array, delta: jax.Array) -> jax.Array:
-        """``envs.grid.is_legal`` for the move ``delta`` from ``pos``, from two packed row words:
+        """``envs.grid.legal_moves`` for the move ``delta`` from ``pos``, from two packed row words:
         the destination is free and, for a diagonal, one of the two orthogonal neighbours it
         cuts past, (r + dr, c) or (r, c + dc), is free. Padding makes off-map cells walls."""
         R = params.view_radius
         row_here = params.wall_rows[level, pos[0] + R]
         row_next = params.wall_rows[level, pos[0] + delta[0] + R]
         col, col_next = pos[1] + R, pos[1] + delta[1] + R
-        dest_ok = ~_bit(row_here, col) & ~_bit(row_next, col_next)
-        corner_ok = ~_bit(row_next, col) | ~_bit(row_here, col_next)
+        dest_ok = ~word_bit(row_here, col) & ~word_bit(row_next, col_next)
+        corner_ok = ~word_bit(row_next, col) | ~word_bit(row_here, col_next)
         diagonal = (delta[0] != 0) & (delta[1] != 0)
         return dest_ok & (~diagonal | corner_ok)
 
@@ -438,18 +286,14 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         # XLA recompute the visibility inside every consumer (each observation cell).
         return jnp.stack([seen, seen | add])[grew.astype(jnp.int32)], grew
 
-    @staticmethod
-    def _unpack(rows: jax.Array, R: int, H: int, W: int) -> jax.Array:
-        """(H, W) bool map of padded packed rows (the inverse of ``pack_rows``, cropped)."""
-        return _bit(rows[R : R + H, None], jnp.arange(R, R + W, dtype=jnp.uint32)[None, :])
-
     def get_obs(self, state: NavigationState, params: NavigationParams) -> dict[str, jax.Array]:
         """The observation of ``state`` (module docstring): what ``reset`` and ``step`` return.
 
         Fully observable: the level's row of ``params.maps``, gathered as one flat row of
         H*W*2 floats. XLA:CPU copies a whole-row gather as a block, where a gather of an
         (H, W, C) slice, or a map built elementwise from the level's walls, runs a scalar
-        index computation per cell: at batch 4096 the row copy was 6-9 times faster."""
+        index computation per cell, which costs more at large batches (see
+        ``jaxplan bench env-speed``)."""
         N, H, W = params.walls.shape
         if not self.partial:
             if params.maps is None:
@@ -458,7 +302,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         walls = params.walls[state.level]
         target = params.target[state.level]
         is_target = (jnp.arange(H)[:, None] == target[0]) & (jnp.arange(W)[None, :] == target[1])
-        seen = self._unpack(state.seen, params.view_radius, H, W)
+        seen = unpack_rows(state.seen, params.view_radius, H, W)
         channels = (seen & walls, seen & ~walls, seen & is_target)
         return {"map": jnp.stack(channels, axis=-1).astype(jnp.float32), "pose": state.pose}
 
@@ -472,7 +316,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
             empty = jnp.zeros((H + 2 * params.view_radius,), jnp.uint32)
             seen, _ = self._look(params, level, empty, pose[-2:])
         visited = repeat = None
-        if self._checked_loop_rule(params.loop_rule) == "revisit":
+        if checked_loop_rule(params.loop_rule) == "revisit":
             visited = self._pose_bits(pose, H, W)
         else:
             repeat = repeat_start(self._pose_index(pose, H, W), params.max_steps, self._num_poses(H, W))
@@ -532,12 +376,8 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         if self.partial:
             seen, grew = self._look(params, state.level, seen, new_pos)
         index = self._pose_index(new_pose, H, W)
-        if self._checked_loop_rule(params.loop_rule) == "revisit":
-            revisit = _bit(visited[index // ROW_BITS], index % ROW_BITS)
-            if grew is not None:
-                revisit = revisit & ~grew
-                visited = jnp.where(grew, jnp.zeros_like(visited), visited)
-            visited = visited | self._pose_bits(new_pose, H, W)
+        if checked_loop_rule(params.loop_rule) == "revisit":
+            visited, revisit = revisit_step(visited, index, grew)
         else:
             repeat, revisit = repeat_step(repeat, index, jnp.minimum(state.time + 1, params.max_steps))
         loop = (acts & revisit) if params.loop_detection else jnp.zeros((), bool)
@@ -562,9 +402,7 @@ class NavigationEnv(Environment[NavigationState, NavigationParams]):
         _, H, W = params.walls.shape
         if not self.partial:
             return np.ones((H, W), bool)
-        rows = np.asarray(state.seen, np.uint64)[params.view_radius : params.view_radius + H]
-        cols = np.arange(params.view_radius, params.view_radius + W, dtype=np.uint64)
-        return ((rows[:, None] >> cols[None, :]) & np.uint64(1)).astype(bool)
+        return np.asarray(unpack_rows(jnp.asarray(state.seen), params.view_radius, H, W))
 
     def render(self, state: NavigationState, params: NavigationParams) -> np.ndarray:
         """RGB uint8 (H*s, W*s, 3), s = ``render_scale``, of one unbatched state (NumPy):

@@ -214,23 +214,9 @@ def visible_window(
     return padded[radius : radius + H, radius : radius + W]
 
 
-# Bit-packed form (used by the environments): a window row is a uint32 whose bit j is
-# window column j, so a (S, S) window is S words and one cell test is a mask and compare.
-ROW_BITS = 32
-
-
-def pack_rows(walls: jax.Array, pad: int) -> jax.Array:
-    """(..., H + 2 pad) uint32 rows of the wall map padded by ``pad`` wall cells on every
-    side: bit (c + pad) of word (r + pad) is walls[r, c]. Needs W + 2 pad <= 32."""
-    walls = jnp.asarray(walls, bool)
-    *lead, H, W = walls.shape
-    if W + 2 * pad > ROW_BITS:
-        raise ValueError(f"bit-packed rows hold {ROW_BITS} cells: width {W} + 2 * {pad} is too wide")
-    padded = jnp.pad(walls, [(0, 0)] * len(lead) + [(pad, pad), (pad, pad)], constant_values=True)
-    weights = jnp.left_shift(jnp.uint32(1), jnp.arange(W + 2 * pad, dtype=jnp.uint32))
-    return jnp.sum(jnp.where(padded, weights, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
-
-
+# Bit-packed form (``envs.bits``, used by the environments): a window row is a uint32 whose
+# bit j is window column j, so a (S, S) window is S words and one cell test is a mask and
+# compare.
 @functools.lru_cache(maxsize=None)
 def row_hiding_masks(rule: str = DEFAULT_RULE, radius: int = DEFAULT_RADIUS) -> tuple:
     """``hiding_sets`` as bit-row masks: per window cell, (single, sets) where single is a

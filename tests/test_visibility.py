@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from envs.bits import pack_rows
 from envs.visibility import (
     blocker_table,
     hiding_sets,
-    pack_rows,
     shadow_window,
     visible_window,
     window_visibility,
