@@ -1,4 +1,5 @@
-"""Maze and obstacle-map generators, and shortest-path experts (planners.md, "Grid task").
+"""Maze and obstacle-map generators, and shortest-path experts (thesis,
+sec:calvin/experiments/gridworld; docs/reference.md#planners).
 
 - ``wilson_maze``: a perfect maze drawn uniformly over the spanning trees of the cell
   lattice by Wilson's algorithm (loop-erased random walks; Wilson 1996), as the thesis says
@@ -13,6 +14,7 @@ All functions are pure JAX: jit with the sizes static, vmap over keys (and maps)
 from __future__ import annotations
 
 from functools import partial
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -146,6 +148,34 @@ def _uniform_choice(key: jax.Array, mask: jax.Array) -> jax.Array:
     return jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf))
 
 
+def _expert_path(
+    key: jax.Array, start: jax.Array, max_len: int, done_action: int, options: Callable
+) -> ExpertTrajectory:
+    """The experts' walk: ``max_len`` steps from pose ``start``. At each step
+    ``options(pose)`` gives (at_target, candidates, successor): the action is done at the
+    target, when no candidate is left and after done, else drawn uniformly among the True
+    entries of ``candidates`` (the actions other than done); ``successor(action, done_now)``
+    is the next pose."""
+
+    def step(carry, step_key):
+        pose, finished, reached = carry
+        at_target, candidates, successor = options(pose)
+        choice = _uniform_choice(step_key, candidates)
+        action = jnp.where(at_target | ~jnp.any(candidates) | finished, done_action, choice)
+        valid = ~finished
+        done_now = action == done_action
+        next_pose = successor(action, done_now)
+        return (next_pose, finished | done_now, reached | (valid & done_now & at_target)), (
+            pose, action, valid,
+        )
+
+    init = (jnp.asarray(start, jnp.int32), jnp.array(False), jnp.array(False))
+    (_, _, reached), (poses, actions, valid) = jax.lax.scan(
+        step, init, jax.random.split(key, max_len)
+    )
+    return ExpertTrajectory(poses, actions.astype(jnp.int32), valid.sum().astype(jnp.int32), reached)
+
+
 def expert_from_distances(
     key: jax.Array, walls: jax.Array, distances: jax.Array, start: jax.Array,
     target: jax.Array, max_len: int,
@@ -159,24 +189,12 @@ def expert_from_distances(
     moves = jnp.asarray(grid.MOVES)
     target = jnp.asarray(target, jnp.int32)
 
-    def step(carry, step_key):
-        pos, finished, reached = carry
+    def options(pos):
         at_target = jnp.all(pos == target)
         candidates = optimal[: grid.NUM_MOVES, pos[0], pos[1]]
-        move = _uniform_choice(step_key, candidates)
-        action = jnp.where(at_target | ~jnp.any(candidates) | finished, grid.DONE, move)
-        valid = ~finished
-        next_pos = pos + moves[action]
-        done_now = action == grid.DONE
-        return (next_pos, finished | done_now, reached | (valid & done_now & at_target)), (
-            pos, action, valid,
-        )
+        return at_target, candidates, lambda action, done_now: pos + moves[action]
 
-    init = (jnp.asarray(start, jnp.int32), jnp.array(False), jnp.array(False))
-    (_, _, reached), (poses, actions, valid) = jax.lax.scan(
-        step, init, jax.random.split(key, max_len)
-    )
-    return ExpertTrajectory(poses, actions.astype(jnp.int32), valid.sum().astype(jnp.int32), reached)
+    return _expert_path(key, start, max_len, grid.DONE, options)
 
 
 @partial(jax.jit, static_argnames=("max_len",))
@@ -185,8 +203,8 @@ def expert_trajectory(
 ) -> ExpertTrajectory:
     """Shortest (Euclidean-cost) path from ``start`` to ``target`` followed by done.
 
-    Random tie-breaking among the optimal moves at every step (planners.md: "Dijkstra,
-    Euclidean cost, random tie-breaking"). Poses (T, 2) = (row, col), actions index MOVES.
+    Random tie-breaking among the optimal moves at every step (docs/reference.md#planners:
+    "Dijkstra, Euclidean cost, random tie-breaking"). Poses (T, 2) = (row, col), actions index MOVES.
     """
     distances = grid.shortest_path_lengths(walls, target)
     return expert_from_distances(key, walls, distances, start, target, max_len)
@@ -207,8 +225,7 @@ def embodied_expert_from_distances(
     target = jnp.asarray(target, jnp.int32)
     acting = jnp.arange(grid.EMBODIED_DONE)  # forward, backward, turn right, turn left
 
-    def step(carry, step_key):
-        pose, finished, reached = carry
+    def options(pose):
         o, cell = pose[0], pose[1:]
         at_target = jnp.all(cell == target)
         next_cell = cell[None, :] + jax.vmap(grid.embodied_translation, (None, 0))(o, acting)
@@ -219,25 +236,14 @@ def embodied_expert_from_distances(
         candidates = legal[: grid.EMBODIED_DONE, o, cell[0], cell[1]] & (
             jnp.abs(next_d + 1.0 - distances[o, cell[0], cell[1]]) < 0.5
         )
-        choice = _uniform_choice(step_key, candidates)
-        action = jnp.where(
-            at_target | ~jnp.any(candidates) | finished, grid.EMBODIED_DONE, choice
-        )
-        valid = ~finished
-        done_now = action == grid.EMBODIED_DONE
-        safe = jnp.minimum(action, grid.EMBODIED_DONE - 1)
-        next_pose = jnp.where(
-            done_now, pose, jnp.concatenate([next_o[safe][None], next_cell[safe]])
-        )
-        return (next_pose, finished | done_now, reached | (valid & done_now & at_target)), (
-            pose, action, valid,
-        )
 
-    init = (jnp.asarray(start, jnp.int32), jnp.array(False), jnp.array(False))
-    (_, _, reached), (poses, actions, valid) = jax.lax.scan(
-        step, init, jax.random.split(key, max_len)
-    )
-    return ExpertTrajectory(poses, actions.astype(jnp.int32), valid.sum().astype(jnp.int32), reached)
+        def successor(action, done_now):
+            safe = jnp.minimum(action, grid.EMBODIED_DONE - 1)
+            return jnp.where(done_now, pose, jnp.concatenate([next_o[safe][None], next_cell[safe]]))
+
+        return at_target, candidates, successor
+
+    return _expert_path(key, start, max_len, grid.EMBODIED_DONE, options)
 
 
 @partial(jax.jit, static_argnames=("max_len", "allow_backward"))
@@ -248,8 +254,8 @@ def embodied_expert_trajectory(
     """Fewest-action embodied path from pose ``start`` = (o, row, col) to the goal cell.
 
     Actions are the EMBODIED_* constants of ``envs.grid`` (unit cost each); the path ends
-    with done as soon as the goal cell is reached, in whatever orientation (planners.md:
-    the reference's final in-place turns are a quirk not reproduced). Poses (T, 3).
+    with done as soon as the goal cell is reached, in whatever orientation
+    (docs/reference.md#planners: the reference's final in-place turns are a quirk not reproduced). Poses (T, 3).
     """
     distances = grid.embodied_shortest_path_lengths(walls, target, allow_backward)
     return embodied_expert_from_distances(
