@@ -214,6 +214,24 @@ def _batched_info(info: dict[str, Any], mask: np.ndarray) -> dict[str, Any]:
 # --------------------------------------------------------------------------- single env
 
 
+def _env_and_params(env_name: str | None, env: Environment | None, params: Any, env_kwargs: dict[str, Any]) -> tuple[Environment, Any]:
+    """The adapters' environment and params: ``env`` or the registry's ``env_name`` built
+    with ``env_kwargs``; ``params``, else the registry's default params (None for ``env``)."""
+    if env is None:
+        if env_name is None:
+            raise ValueError("pass env_name (a registry name) or env")
+        env, default_params = _make(env_name, env_kwargs)
+        params = default_params if params is None else params
+    elif env_kwargs:
+        raise ValueError(f"env_kwargs {sorted(env_kwargs)} are only used with env_name")
+    return env, params
+
+
+def _check_render_mode(render_mode: str | None) -> None:
+    if render_mode is not None and render_mode not in _RENDER_MODES:
+        raise ValueError(f"render_mode must be one of {_RENDER_MODES} or None, got {render_mode!r}")
+
+
 class GymnasiumEnv(gymnasium.Env):
     """A registry environment (or any ``env``/``params`` pair) as a ``gymnasium.Env``."""
 
@@ -228,15 +246,8 @@ class GymnasiumEnv(gymnasium.Env):
         params: Any = None,
         **env_kwargs: Any,
     ) -> None:
-        if env is None:
-            if env_name is None:
-                raise ValueError("pass env_name (a registry name) or env")
-            env, default_params = _make(env_name, env_kwargs)
-            params = default_params if params is None else params
-        elif env_kwargs:
-            raise ValueError(f"env_kwargs {sorted(env_kwargs)} are only used with env_name")
-        if render_mode is not None and render_mode not in _RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {_RENDER_MODES} or None, got {render_mode!r}")
+        env, params = _env_and_params(env_name, env, params, env_kwargs)
+        _check_render_mode(render_mode)
         self.env = env
         self.params = env.default_params if params is None else params
         self.render_mode = render_mode
@@ -299,17 +310,10 @@ class GymnasiumVectorEnv(VectorEnv):
         params: Any = None,
         **env_kwargs: Any,
     ) -> None:
-        if env is None:
-            if env_name is None:
-                raise ValueError("pass env_name (a registry name) or env")
-            env, default_params = _make(env_name, env_kwargs)
-            params = default_params if params is None else params
-        elif env_kwargs:
-            raise ValueError(f"env_kwargs {sorted(env_kwargs)} are only used with env_name")
+        env, params = _env_and_params(env_name, env, params, env_kwargs)
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if render_mode is not None and render_mode not in _RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {_RENDER_MODES} or None, got {render_mode!r}")
+        _check_render_mode(render_mode)
         self.env = env
         self.params = env.default_params if params is None else params
         self.num_envs = int(num_envs)
