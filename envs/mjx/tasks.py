@@ -73,6 +73,26 @@ def _positions(qpos: jax.Array, skip: int, exclude: bool) -> jax.Array:
     return qpos[skip:] if exclude else qpos
 
 
+def _noisy_reset(env: MjxEnv, key: jax.Array, scale: Any, qvel_noise: Any = uniform_noise) -> tuple[jax.Array, jax.Array]:
+    """The v5 reset: qpos uniform in ``+-scale`` around ``qpos0``, qvel ``qvel_noise``
+    (``uniform_noise`` or ``normal_noise``) of the same scale."""
+    k_pos, k_vel = jax.random.split(key)
+    qpos = env.init_qpos + uniform_noise(k_pos, (env.nq,), scale)
+    qvel = qvel_noise(k_vel, (env.nv,), scale)
+    return qpos, qvel
+
+
+def _planar_info(qpos: jax.Array, x_velocity: jax.Array, y_velocity: jax.Array) -> dict[str, jax.Array]:
+    """The position and velocity entries of the info of the tasks that move in the plane."""
+    return {
+        "x_position": qpos[0],
+        "y_position": qpos[1],
+        "distance_from_origin": jnp.linalg.norm(qpos[0:2]),
+        "x_velocity": x_velocity,
+        "y_velocity": y_velocity,
+    }
+
+
 # ============================================================================== Ant
 
 
@@ -114,10 +134,7 @@ class Ant(MjxEnv):
     post_constraint = True
 
     def reset_qpos_qvel(self, key: jax.Array, params: AntParams) -> tuple[jax.Array, jax.Array]:
-        k_pos, k_vel = jax.random.split(key)
-        qpos = self.init_qpos + uniform_noise(k_pos, (self.nq,), params.reset_noise_scale)
-        qvel = normal_noise(k_vel, (self.nv,), params.reset_noise_scale)
-        return qpos, qvel
+        return _noisy_reset(self, key, params.reset_noise_scale, normal_noise)
 
     def contact_forces(self, data: Any, params: AntParams) -> jax.Array:
         low, high = params.contact_force_range
@@ -152,11 +169,7 @@ class Ant(MjxEnv):
         reward = forward_reward + healthy_reward - ctrl_cost - contact_cost
         terminated = jnp.logical_and(~healthy, params.terminate_when_unhealthy)
         info = {
-            "x_position": data.qpos[0],
-            "y_position": data.qpos[1],
-            "distance_from_origin": jnp.linalg.norm(data.qpos[0:2]),
-            "x_velocity": x_velocity,
-            "y_velocity": y_velocity,
+            **_planar_info(data.qpos, x_velocity, y_velocity),
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
             "reward_contact": -contact_cost,
@@ -191,10 +204,7 @@ class HalfCheetah(MjxEnv):
     default_frame_skip = 5
 
     def reset_qpos_qvel(self, key, params: HalfCheetahParams):
-        k_pos, k_vel = jax.random.split(key)
-        qpos = self.init_qpos + uniform_noise(k_pos, (self.nq,), params.reset_noise_scale)
-        qvel = normal_noise(k_vel, (self.nv,), params.reset_noise_scale)
-        return qpos, qvel
+        return _noisy_reset(self, key, params.reset_noise_scale, normal_noise)
 
     def get_obs(self, data, params: HalfCheetahParams):
         position = _positions(data.qpos, 1, params.exclude_current_positions_from_observation)
@@ -256,10 +266,7 @@ class _PlanarWalker(MjxEnv):
     default_frame_skip = 4
 
     def reset_qpos_qvel(self, key, params):
-        k_pos, k_vel = jax.random.split(key)
-        qpos = self.init_qpos + uniform_noise(k_pos, (self.nq,), params.reset_noise_scale)
-        qvel = uniform_noise(k_vel, (self.nv,), params.reset_noise_scale)
-        return qpos, qvel
+        return _noisy_reset(self, key, params.reset_noise_scale)
 
     def get_obs(self, data, params):
         position = _positions(data.qpos, 1, params.exclude_current_positions_from_observation)
@@ -366,10 +373,7 @@ class Humanoid(MjxEnv):
     solver = int(mujoco.mjtSolver.mjSOL_NEWTON)  # MJX has no PGS (the MJCF's choice)
 
     def reset_qpos_qvel(self, key, params: HumanoidParams):
-        k_pos, k_vel = jax.random.split(key)
-        qpos = self.init_qpos + uniform_noise(k_pos, (self.nq,), params.reset_noise_scale)
-        qvel = uniform_noise(k_vel, (self.nv,), params.reset_noise_scale)
-        return qpos, qvel
+        return _noisy_reset(self, key, params.reset_noise_scale)
 
     def get_obs(self, data, params: HumanoidParams):
         parts = [_positions(data.qpos, 2, params.exclude_current_positions_from_observation), data.qvel]
@@ -416,13 +420,9 @@ class Humanoid(MjxEnv):
         reward = forward_reward + healthy_reward - ctrl_cost - contact_cost
         terminated = jnp.logical_and(~healthy, params.terminate_when_unhealthy)
         info = {
-            "x_position": data.qpos[0],
-            "y_position": data.qpos[1],
+            **_planar_info(data.qpos, x_velocity, y_velocity),
             "tendon_length": data.ten_length,
             "tendon_velocity": impl_field(data, "ten_velocity"),
-            "distance_from_origin": jnp.linalg.norm(data.qpos[0:2]),
-            "x_velocity": x_velocity,
-            "y_velocity": y_velocity,
             "reward_survive": healthy_reward,
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
@@ -514,10 +514,7 @@ class Swimmer(MjxEnv):
     default_frame_skip = 4
 
     def reset_qpos_qvel(self, key, params: SwimmerParams):
-        k_pos, k_vel = jax.random.split(key)
-        qpos = self.init_qpos + uniform_noise(k_pos, (self.nq,), params.reset_noise_scale)
-        qvel = uniform_noise(k_vel, (self.nv,), params.reset_noise_scale)
-        return qpos, qvel
+        return _noisy_reset(self, key, params.reset_noise_scale)
 
     def get_obs(self, data, params: SwimmerParams):
         position = _positions(data.qpos, 2, params.exclude_current_positions_from_observation)
@@ -531,11 +528,7 @@ class Swimmer(MjxEnv):
         forward_reward = params.forward_reward_weight * x_velocity
         ctrl_cost = _ctrl_cost(params.ctrl_cost_weight, action)
         info = {
-            "x_position": data.qpos[0],
-            "y_position": data.qpos[1],
-            "distance_from_origin": jnp.linalg.norm(data.qpos[0:2]),
-            "x_velocity": x_velocity,
-            "y_velocity": y_velocity,
+            **_planar_info(data.qpos, x_velocity, y_velocity),
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
         }
