@@ -1,4 +1,5 @@
-"""Maze navigation tasks and expert-trajectory datasets (planners.md, "Grid task").
+"""Maze navigation tasks and expert-trajectory datasets (thesis,
+sec:calvin/experiments/gridworld; docs/reference.md#planners).
 
 A task is a Wilson maze with a random target and a random start at least ``min_moves``
 expert moves from it (the thesis: a minimum topological distance equal to the environment
@@ -22,11 +23,13 @@ oracle; a failing task is resampled).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import tempfile
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -74,7 +77,7 @@ class Dataset:
 def _in_interior(oracle, walls: jax.Array, target: jax.Array) -> jax.Array:
     """``oracle(walls, target)`` computed on the map without its wall border, padded back
     with inf. Exact for maps whose border is all wall (cells outside count as walls), as
-    Wilson mazes are; saves ~25% of the VI work on 15x15 mazes."""
+    Wilson mazes are; the VI then runs on 13x13 cells instead of 15x15."""
     inner = oracle(walls[1:-1, 1:-1], target - 1)
     pad = [(0, 0)] * (inner.ndim - 2) + [(1, 1), (1, 1)]
     return jnp.pad(inner, pad, constant_values=jnp.inf)
@@ -307,7 +310,8 @@ def dataset_statistics(dataset: Dataset, embodied: bool | None = None) -> dict[s
 
     2D: diagonal share = diagonal moves / all moves (done excluded). Embodied: forward (and
     backward) steps along a diagonal orientation / all translation steps.
-    planners.md reference (2D, its random-walk generator): mean 20.9, range 16-37, ~40%.
+    The reference (docs/reference.md#planners; 2D, its random-walk generator): mean 20.9,
+    range 16-37, ~40%.
     """
     lengths = np.asarray(dataset.lengths)
     actions = np.asarray(dataset.actions)
@@ -378,26 +382,23 @@ def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
 def load_or_make_dataset(
     seed: int,
     num_mazes: int,
-    embodied: bool = False,
-    height_cells: int = 7,
-    width_cells: int = 7,
-    min_moves: int = 15,
-    max_len: int | None = None,
+    *,
     cache_dir: str | os.PathLike | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
+    **spec: Any,
 ) -> Dataset:
-    """``make_dataset`` with an on-disk cache (``default_cache_dir()`` unless given).
+    """``make_dataset(seed, num_mazes, **spec)`` with an on-disk cache (``default_cache_dir()``
+    unless given); ``spec``: ``make_dataset``'s keywords but ``batch_size``, with its defaults.
 
     The file is keyed by the parameters that define the data (not ``batch_size``) and
     ``FORMAT_VERSION``, and stores them and ``dataset_statistics`` as metadata.
     """
-    if max_len is None:
-        max_len = _default_max_len(height_cells, width_cells, embodied)
-    params = dict(
-        seed=int(seed), num_mazes=int(num_mazes), embodied=bool(embodied),
-        height_cells=int(height_cells), width_cells=int(width_cells),
-        min_moves=int(min_moves), max_len=int(max_len),
-    )
+    bound = inspect.signature(make_dataset).bind(seed, num_mazes, **spec)
+    bound.apply_defaults()
+    params = {name: value for name, value in bound.arguments.items() if name != "batch_size"}
+    if params["max_len"] is None:
+        params["max_len"] = _default_max_len(params["height_cells"], params["width_cells"], params["embodied"])
+    params = {name: bool(value) if name == "embodied" else int(value) for name, value in params.items()}
     path = dataset_cache_path(cache_dir, **params)
     if path.exists():
         try:
@@ -408,7 +409,7 @@ def load_or_make_dataset(
             pass  # unreadable or foreign file: regenerate and overwrite
     dataset = make_dataset(**params, batch_size=batch_size)
     meta = dict(
-        format_version=FORMAT_VERSION, params=params, stats=dataset_statistics(dataset, embodied)
+        format_version=FORMAT_VERSION, params=params, stats=dataset_statistics(dataset, params["embodied"])
     )
     save_dataset(dataset, path, meta)
     return dataset
