@@ -85,7 +85,8 @@ def _colour_py(position: int, goal_up: bool, length: int) -> int:
 
 
 class Corridor(Environment[CorridorState, CorridorParams]):
-    """Corridor of length L (options.md, "Corridor environment"); see the module docstring.
+    """Corridor of length L (thesis, sec:ppoem/experiments/corridor;
+    docs/reference.md#option-agents); see the module docstring.
 
     ``Corridor(length, max_steps)`` only fixes ``default_params``; reset and step read
     everything from ``params``.

@@ -1,7 +1,8 @@
 """Visibility in a square window around the agent (partially observable grids).
 
-Two rules, ``VISIBILITY_RULES`` (thesis: "ray-casting ... up to 2 cells away"; planners.md:
-a 5x5 window, radius 2, "shadow-casting occlusion"). Cells are unit squares centred on
+Two rules, ``VISIBILITY_RULES`` (thesis, sec:calvin/experiments/partially_observable:
+"ray-casting ... up to 2 cells away"; docs/reference.md#planners: a 5x5 window, radius 2,
+"shadow-casting occlusion"). Cells are unit squares centred on
 integer coordinates; cells outside the map count as walls; walls can be seen (they only hide
 what lies behind them).
 

@@ -25,8 +25,8 @@ CPU. A faster, no longer Gymnasium-exact variant swaps the model's options::
     opt = dataclasses.replace(params.model.opt, iterations=4, ls_iterations=8)
     params = params.replace(model=params.model.replace(opt=opt))
 
-(Hopper, 64 envs on a loaded 2-core CPU: 184 steps/s as shipped, 343 with (4, 8), 1337
-with (1, 4); Brax's own MJCF variants also replace RK4 by Euler.)
+(``jaxplan bench env-speed`` measures the tasks as shipped, results/env-speed/mjx; Brax's
+own MJCF variants also replace RK4 by Euler.)
 
 No Brax code is used: Brax's MJX pipeline is a thin layer over the same three calls
 (``put_model`` / ``make_data`` / ``step``), and Brax's own locomotion envs differ from
@@ -50,9 +50,8 @@ from envs.core import EnvParams, Environment
 from envs.spaces import Box
 
 
-# XLA options that cut the CPU compile time of an MJX step about threefold (measured on
-# Reacher's forward pass: 7.0 -> 2.5 CPU seconds) at the price of slower execution: for
-# tests and short checks, e.g. ``jax.jit(env.step, compiler_options=FAST_COMPILE)``.
+# XLA options that cut the CPU compile time of an MJX step at the price of slower
+# execution: for tests and short checks, e.g. ``jax.jit(env.step, compiler_options=FAST_COMPILE)``.
 # They change code generation only, not the arithmetic (no fast-math).
 FAST_COMPILE: dict[str, Any] = {
     "xla_cpu_use_fusion_emitters": False,
