@@ -23,13 +23,11 @@ oracle; a failing task is resampled).
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 import tempfile
 from functools import partial
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -382,23 +380,26 @@ def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
 def load_or_make_dataset(
     seed: int,
     num_mazes: int,
-    *,
+    embodied: bool = False,
+    height_cells: int = 7,
+    width_cells: int = 7,
+    min_moves: int = 15,
+    max_len: int | None = None,
     cache_dir: str | os.PathLike | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
-    **spec: Any,
 ) -> Dataset:
-    """``make_dataset(seed, num_mazes, **spec)`` with an on-disk cache (``default_cache_dir()``
-    unless given); ``spec``: ``make_dataset``'s keywords but ``batch_size``, with its defaults.
+    """``make_dataset`` with an on-disk cache (``default_cache_dir()`` unless given).
 
     The file is keyed by the parameters that define the data (not ``batch_size``) and
     ``FORMAT_VERSION``, and stores them and ``dataset_statistics`` as metadata.
     """
-    bound = inspect.signature(make_dataset).bind(seed, num_mazes, **spec)
-    bound.apply_defaults()
-    params = {name: value for name, value in bound.arguments.items() if name != "batch_size"}
-    if params["max_len"] is None:
-        params["max_len"] = _default_max_len(params["height_cells"], params["width_cells"], params["embodied"])
-    params = {name: bool(value) if name == "embodied" else int(value) for name, value in params.items()}
+    if max_len is None:
+        max_len = _default_max_len(height_cells, width_cells, embodied)
+    params = dict(
+        seed=int(seed), num_mazes=int(num_mazes), embodied=bool(embodied),
+        height_cells=int(height_cells), width_cells=int(width_cells),
+        min_moves=int(min_moves), max_len=int(max_len),
+    )
     path = dataset_cache_path(cache_dir, **params)
     if path.exists():
         try:
@@ -409,7 +410,7 @@ def load_or_make_dataset(
             pass  # unreadable or foreign file: regenerate and overwrite
     dataset = make_dataset(**params, batch_size=batch_size)
     meta = dict(
-        format_version=FORMAT_VERSION, params=params, stats=dataset_statistics(dataset, params["embodied"])
+        format_version=FORMAT_VERSION, params=params, stats=dataset_statistics(dataset, embodied)
     )
     save_dataset(dataset, path, meta)
     return dataset
