@@ -1,4 +1,5 @@
-"""Maze navigation tasks and expert-trajectory datasets (planners.md, "Grid task").
+"""Maze navigation tasks and expert-trajectory datasets (thesis,
+sec:calvin/experiments/gridworld; docs/reference.md#planners).
 
 A task is a Wilson maze with a random target and a random start at least ``min_moves``
 expert moves from it (the thesis: a minimum topological distance equal to the environment
@@ -74,7 +75,7 @@ class Dataset:
 def _in_interior(oracle, walls: jax.Array, target: jax.Array) -> jax.Array:
     """``oracle(walls, target)`` computed on the map without its wall border, padded back
     with inf. Exact for maps whose border is all wall (cells outside count as walls), as
-    Wilson mazes are; saves ~25% of the VI work on 15x15 mazes."""
+    Wilson mazes are; the VI then runs on 13x13 cells instead of 15x15."""
     inner = oracle(walls[1:-1, 1:-1], target - 1)
     pad = [(0, 0)] * (inner.ndim - 2) + [(1, 1), (1, 1)]
     return jnp.pad(inner, pad, constant_values=jnp.inf)
@@ -307,7 +308,8 @@ def dataset_statistics(dataset: Dataset, embodied: bool | None = None) -> dict[s
 
     2D: diagonal share = diagonal moves / all moves (done excluded). Embodied: forward (and
     backward) steps along a diagonal orientation / all translation steps.
-    planners.md reference (2D, its random-walk generator): mean 20.9, range 16-37, ~40%.
+    The reference (docs/reference.md#planners; 2D, its random-walk generator): mean 20.9,
+    range 16-37, ~40%.
     """
     lengths = np.asarray(dataset.lengths)
     actions = np.asarray(dataset.actions)
