@@ -39,6 +39,8 @@ from envs import grid, maze
 FORMAT_VERSION = 1  # bump when the generation procedure or the file layout changes
 MAX_TARGET_DRAWS = 64
 DEFAULT_BATCH_SIZE = 1000  # mazes per compiled call of make_dataset
+MAZE_CELLS = 7  # the thesis' 15x15 mazes: 7x7 cells and the walls between them
+MIN_EXPERT_MOVES = 15  # the thesis' minimum start-target distance, the maze's size
 VMAP_CHUNK = 32  # tasks vmapped together per work-pool round: small chunks keep the VI
 # arrays in cache, and each chunk's fixed-point loops stop at its own slowest maze
 
@@ -222,9 +224,9 @@ def _task_keys(key: jax.Array, num: int) -> jax.Array:
 def sample_tasks(
     key: jax.Array,
     num: int,
-    height_cells: int = 7,
-    width_cells: int = 7,
-    min_moves: int = 15,
+    height_cells: int = MAZE_CELLS,
+    width_cells: int = MAZE_CELLS,
+    min_moves: int = MIN_EXPERT_MOVES,
     embodied: bool = False,
 ) -> Tasks:
     """``num`` tasks, each on its own Wilson maze (see the module docstring).
@@ -265,9 +267,9 @@ def make_dataset(
     seed: int,
     num_mazes: int,
     embodied: bool = False,
-    height_cells: int = 7,
-    width_cells: int = 7,
-    min_moves: int = 15,
+    height_cells: int = MAZE_CELLS,
+    width_cells: int = MAZE_CELLS,
+    min_moves: int = MIN_EXPERT_MOVES,
     max_len: int | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
 ) -> Dataset:
@@ -381,9 +383,9 @@ def load_or_make_dataset(
     seed: int,
     num_mazes: int,
     embodied: bool = False,
-    height_cells: int = 7,
-    width_cells: int = 7,
-    min_moves: int = 15,
+    height_cells: int = MAZE_CELLS,
+    width_cells: int = MAZE_CELLS,
+    min_moves: int = MIN_EXPERT_MOVES,
     max_len: int | None = None,
     cache_dir: str | os.PathLike | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,

@@ -430,7 +430,5 @@ def level_maps(walls: jax.Array, target: jax.Array) -> jax.Array:
 def _default_params(mode: str, num_levels: int, visibility: str = DEFAULT_RULE) -> NavigationParams:
     from envs import datasets  # written separately; imported lazily so this module stands alone
 
-    tasks = datasets.sample_tasks(
-        jax.random.key(0), num_levels, height_cells=7, width_cells=7, min_moves=15, embodied=(mode == EMBODIED)
-    )
+    tasks = datasets.sample_tasks(jax.random.key(0), num_levels, embodied=(mode == EMBODIED))
     return NavigationEnv(mode, visibility=visibility).make_params(tasks)

@@ -119,7 +119,8 @@ def test_make_params_accepts_dataset_tasks_and_default_params_calls_sample_tasks
     rng = np.random.default_rng(0)
     calls = []
 
-    def fake_sample_tasks(key, num, height_cells=7, width_cells=7, min_moves=15, embodied=False):
+    def fake_sample_tasks(key, num, height_cells=datasets.MAZE_CELLS, width_cells=datasets.MAZE_CELLS,
+                          min_moves=datasets.MIN_EXPERT_MOVES, embodied=False):
         calls.append(dict(num=num, height_cells=height_cells, width_cells=width_cells, min_moves=min_moves, embodied=embodied))
         levels = bank(np.stack([dfs_maze(rng, 7) for _ in range(num)]), rng, embodied)
         return datasets.Tasks(walls=jnp.asarray(levels.walls), start=jnp.asarray(levels.start), target=jnp.asarray(levels.target))
