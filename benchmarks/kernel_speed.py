@@ -49,9 +49,6 @@ SETTINGS = ("plain-9", "calvin-2d", "calvin-2d-5x5", "calvin-embodied")
 BATCHES = (1, 16, 128, 1024, 4096)
 VARIANTS = tuple(f"batch-{b}" for b in BATCHES)
 
-MOVES = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))  # + done
-DONE = 8
-UNREACHABLE = -1e6
 OPTION_DEFAULTS: dict[str, Any] = {
     "iterations": 60,
     "size": 15,
@@ -98,25 +95,6 @@ def validate_configuration(cfg: Configuration) -> None:
 # --------------------------------------------------------------------------- problems
 
 
-def _legal_moves(walls: np.ndarray) -> np.ndarray:
-    """(9, H, W) bool: move legal from a free cell (destination free; a diagonal also
-    needs one of the two orthogonal cells it cuts past free); done legal on free cells."""
-    H, W = walls.shape
-    free = np.pad(~walls, 1, constant_values=False)
-
-    def free_at(dr, dc):
-        return free[1 + dr : 1 + dr + H, 1 + dc : 1 + dc + W]
-
-    out = np.zeros((9, H, W), bool)
-    for a, (dr, dc) in enumerate(MOVES):
-        ok = free_at(0, 0) & free_at(dr, dc)
-        if dr and dc:
-            ok &= free_at(dr, 0) | free_at(0, dc)
-        out[a] = ok
-    out[DONE] = free_at(0, 0)
-    return out
-
-
 def _softmax(x: np.ndarray, axis: int) -> np.ndarray:
     e = np.exp(x - x.max(axis=axis, keepdims=True))
     return e / e.sum(axis=axis, keepdims=True)
@@ -124,35 +102,39 @@ def _softmax(x: np.ndarray, axis: int) -> np.ndarray:
 
 def make_problem(setting: str, batch: int, size: int, seed: int = 0) -> dict[str, Any]:
     """Inputs of one configuration, NumPy float32, batch LAST (maps (A, [O,] H, W, B))."""
+    import jax
+
+    from envs import grid
+
     rng = np.random.default_rng(seed)
     H = W = size
     if setting == "plain-9":
-        legal = np.zeros((9, H, W, batch), bool)
+        walls = np.zeros((batch, H, W), bool)
+        targets = []
         for b in range(batch):
-            walls = rng.uniform(size=(H, W)) < 0.3
-            target = (rng.integers(H), rng.integers(W))
-            walls[target] = False
-            lg = _legal_moves(walls)
-            lg[DONE] = False
-            lg[DONE][target] = True
-            legal[..., b] = lg
-        costs = np.array([math.hypot(*m) for m in MOVES] + [0.0], np.float32)
+            walls[b] = rng.uniform(size=(H, W)) < 0.3
+            targets.append((rng.integers(H), rng.integers(W)))
+            walls[b][targets[-1]] = False
+        legal = np.moveaxis(np.array(jax.vmap(grid.legal_moves)(walls)), 0, -1)
+        legal[grid.DONE] = False
+        for b, (r, c) in enumerate(targets):
+            legal[grid.DONE, r, c, b] = True
         return {
-            "kind": "plain", "legal": legal, "reward": -costs.reshape(9, 1, 1, 1),
-            "gamma": np.float32(1.0), "v0": np.full((H, W, batch), UNREACHABLE, np.float32),
+            "kind": "plain", "legal": legal, "reward": -grid.MOVE_COSTS.reshape(grid.NUM_ACTIONS, 1, 1, 1),
+            "gamma": np.float32(1.0), "v0": np.full((H, W, batch), grid.UNREACHABLE_REWARD, np.float32),
             "states": H * W,
         }
     k = 5 if setting == "calvin-2d-5x5" else 3
     if setting == "calvin-embodied":
-        A, O = 5, 8
+        A, O = grid.NUM_EMBODIED_ACTIONS, grid.NUM_ORIENTATIONS
         motion = _softmax(10 * rng.normal(size=(A, O, O * k * k)), -1).reshape(A, O, O, k, k)
         maps = (A, O, H, W, batch)
-        terminal = 4
+        terminal = grid.EMBODIED_DONE
     else:
-        A, O = 9, 1
+        A, O = grid.NUM_ACTIONS, 1
         motion = _softmax(10 * rng.normal(size=(A, k * k)), -1).reshape(A, k, k)
         maps = (A, H, W, batch)
-        terminal = DONE
+        terminal = grid.DONE
     available = 1 / (1 + np.exp(-rng.normal(size=maps)))
     reward = rng.normal(size=maps) * 0.1 - 0.05
     # the loss reads Q at one random state per sample (CALVIN's readout), random weights
@@ -298,6 +280,9 @@ def _np_windows(Vp: np.ndarray, k: int, H: int, W: int) -> list[np.ndarray]:
 def numpy_forward(p: dict[str, Any], K: int) -> np.ndarray:
     """The same K backups in NumPy (batch last)."""
     if p["kind"] == "plain":
+        from envs.grid import DONE
+        from jaxplan.kernels.grid import GRID_MOVES
+
         legal, reward, gamma = p["legal"], p["reward"], p["gamma"]
         V = p["v0"].copy()
         H, W, B = V.shape
@@ -307,7 +292,7 @@ def numpy_forward(p: dict[str, Any], K: int) -> np.ndarray:
         for _ in range(K):
             Vp[1:-1, 1:-1] = V
             V = masked.copy()
-            for a, (dr, dc) in enumerate(MOVES):
+            for a, (dr, dc) in enumerate(GRID_MOVES[:DONE]):
                 np.multiply(Vp[1 + dr : 1 + dr + H, 1 + dc : 1 + dc + W], gamma, out=q)
                 q += reward[a]
                 q[~legal[a]] = -np.inf
@@ -351,13 +336,13 @@ def torch_available() -> bool:
 def _torch_problem(p: dict[str, Any]):
     import torch
 
+    from jaxplan.kernels.grid import GRID_MOVES, moves_to_motion
+
     first = lambda x: torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, 0)))
     if p["kind"] == "plain":
-        kernels = np.zeros((9, 1, 3, 3), np.float32)
-        for a, (dr, dc) in enumerate(MOVES):
-            kernels[a, 0, 1 + dr, 1 + dc] = 1.0
+        kernels = np.array(moves_to_motion(GRID_MOVES))[:, None]  # (A, 1, 3, 3)
         return {"kind": "plain", "motion": torch.from_numpy(kernels), "legal": first(p["legal"]),
-                "reward": torch.from_numpy(p["reward"].reshape(1, 9, 1, 1)), "gamma": float(p["gamma"]),
+                "reward": torch.from_numpy(p["reward"].reshape(1, -1, 1, 1)), "gamma": float(p["gamma"]),
                 "v0": first(p["v0"])}
     motion = torch.from_numpy(p["motion"])
     A = motion.shape[0]
@@ -377,6 +362,8 @@ def torch_forward(t: dict[str, Any], K: int, motion=None, available=None, reward
     """The reference's form: N = conv2d(V, P), Q = R + gamma * A * N, V = max_a Q; returns (V, Q)."""
     import torch
     import torch.nn.functional as F
+
+    from envs.grid import DONE
 
     motion = t["motion"] if motion is None else motion
     k = motion.shape[-1]
