@@ -75,6 +75,31 @@ class Params(NamedTuple):
     legal: Optional[jax.Array]
 
 
+class Residuals(NamedTuple):
+    """What ``forward`` keeps for ``backward``: the inputs of backups 1..K-1 in their
+    segments (``_segments``), then the K-th backup's input and output.
+
+    store: ``first`` (rem, O', H, W, B), the first segment's inputs, and ``rest``
+    (full, seg, O', H, W, B), the others'; recompute: ``first`` None and ``rest``
+    (full, O', H, W, B), the other segments' first inputs, re-run from ``v0`` = V_0."""
+
+    first: Optional[jax.Array]
+    rest: Optional[jax.Array]
+    last_input: jax.Array  # V_{K-1}
+    last_q: jax.Array  # Q_K
+    v0: Optional[jax.Array]  # V_0 (recompute only)
+
+
+class ReverseCarry(NamedTuple):
+    """What the reverse loop carries from a backup to the one before it."""
+
+    dV: jax.Array  # cotangent of the backup's output V, (O, H, W, B)
+    d_reward: jax.Array  # sum of dQ so far, (A, O, H, W, B)
+    d_coefficient: jax.Array  # sum of dQ * N so far: the cotangent of gamma * A
+    d_motion: Optional[jax.Array]  # partial sums of dP (``_motion_grad``); dense kind only
+    pending: Optional[tuple] = None  # (gN, padded V) of the backup whose dP is added next
+
+
 @dataclass(frozen=True)
 class Spec:
     """Static description of a problem (hashable)."""
@@ -136,15 +161,29 @@ def _shared_3d(prm: Params, spec: Spec, ndim: int, rank: int) -> bool:
     return spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1 and ndim == rank
 
 
+def _pull_window(d: int, spec: Spec) -> tuple[slice, slice]:
+    """The (H, W) slices of a padded map that read it at s - d for offset index d (the
+    transpose of ``_windows``' window d)."""
+    kh, kw = spec.kernel
+    i, j = divmod(d, kw)
+    ii, jj = kh - 1 - i, kw - 1 - j
+    return slice(ii, ii + spec.height), slice(jj, jj + spec.width)
+
+
+def _motion_matrix(prm: Params, spec: Spec, dtype) -> jax.Array:
+    """Shared 3D motion kernels as one (A * O, O' * D) matrix, zero rows without successor."""
+    A, O, P = spec.num_actions, spec.orientations, spec.sources
+    D = spec.kernel[0] * spec.kernel[1]
+    return (prm.motion[..., 0] * _successor_mask(spec, dtype)[..., 0]).reshape(A * O, P * D)
+
+
 def _neighbours_matmul(xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
     """All N_a, (A, O, H, W, B), zero rows without successor, as one matrix product
     (A * O, O' * D) x (O' * D, H * W * B) over the stacked shifted maps of a padded V
     (O', H + 2 ph, W + 2 pw, B); 3D, shared kernels (``_shared_3d``)."""
-    A, O, P = spec.num_actions, spec.orientations, spec.sources
     win = _windows(xp, spec)
-    m = (prm.motion[..., 0] * _successor_mask(spec, xp.dtype)[..., 0]).reshape(A * O, P * len(win))
-    S = jnp.stack(win, axis=1).reshape(P * len(win), -1)
-    return (m @ S).reshape(spec.map_shape)
+    S = jnp.stack(win, axis=1).reshape(spec.sources * len(win), -1)
+    return (_motion_matrix(prm, spec, xp.dtype) @ S).reshape(spec.map_shape)
 
 
 def _neighbours(xp: jax.Array, prm: Params, spec: Spec) -> list[Optional[jax.Array]]:
@@ -192,32 +231,32 @@ def _neighbours(xp: jax.Array, prm: Params, spec: Spec) -> list[Optional[jax.Arr
     return out
 
 
-def _q_list(xp: jax.Array, prm: Params, spec: Spec) -> list[jax.Array]:
-    """[Q_a], Q_a = R_a + gamma * A_a * N_a (masked by ``legal``), from a padded V."""
-    shape = xp.shape[:-4] + spec.value_shape
+def _action_coefficient(prm: Params, a: int) -> jax.Array:
+    """gamma * A_a, the factor of N_a in Q_a."""
+    return prm.gamma if prm.available is None else prm.gamma * prm.available[a]
+
+
+def _q_of_neighbours(ns: list[Optional[jax.Array]], prm: Params, shape: tuple[int, ...]) -> list[jax.Array]:
+    """[Q_a], Q_a = R_a + gamma * A_a * N_a (R_a where N_a is None), masked by ``legal``
+    and broadcast to ``shape``."""
     qs = []
-    for a, n in enumerate(_neighbours(xp, prm, spec)):
+    for a, n in enumerate(ns):
         r = prm.reward[a]
-        if n is None:
-            q = jnp.broadcast_to(r, shape)
-        else:
-            coef = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
-            q = r + coef * n
+        q = jnp.broadcast_to(r, shape) if n is None else r + _action_coefficient(prm, a) * n
         if prm.legal is not None:
             q = jnp.where(prm.legal[a], q, -jnp.inf)
         qs.append(jnp.broadcast_to(q, shape))
     return qs
 
 
+def _q_list(xp: jax.Array, prm: Params, spec: Spec) -> list[jax.Array]:
+    """[Q_a] of one backup from a padded V (..., O', H + 2 ph, W + 2 pw, B)."""
+    return _q_of_neighbours(_neighbours(xp, prm, spec), prm, xp.shape[:-4] + spec.value_shape)
+
+
 def _initial_q(prm: Params, spec: Spec) -> list[jax.Array]:
     """Q_0 = R (masked by ``legal``), broadcast to (O, H, W, B) per action."""
-    qs = []
-    for a in range(spec.num_actions):
-        q = prm.reward[a]
-        if prm.legal is not None:
-            q = jnp.where(prm.legal[a], q, -jnp.inf)
-        qs.append(jnp.broadcast_to(q, spec.value_shape))
-    return qs
+    return _q_of_neighbours([None] * spec.num_actions, prm, spec.value_shape)
 
 
 def max_chain(qs: list[jax.Array]) -> jax.Array:
@@ -310,18 +349,15 @@ def _transpose_neighbours(gN: jax.Array, prm: Params, spec: Spec) -> jax.Array:
 
     3D with shared kernels, as in ``_neighbours``: G_d(o') = sum_{a, o} P(o', d | a, o) gN(a, o)
     as one matrix product (O' * D, A * O) x (A * O, H * W * B), then D shifted sums."""
-    H, W = spec.height, spec.width
     kh, kw = spec.kernel
     ph, pw = spec.pad
     if _shared_3d(prm, spec, gN.ndim, 5):
         A, O, P, D = spec.num_actions, spec.orientations, spec.sources, kh * kw
-        m = (prm.motion[..., 0] * _successor_mask(spec, gN.dtype)[..., 0]).reshape(A * O, P * D)
+        m = _motion_matrix(prm, spec, gN.dtype)
         Gp = _pad_hw((m.T @ gN.reshape(A * O, -1)).reshape((P, D) + gN.shape[2:]), ph, pw)
         out = None
         for d in range(D):
-            i, j = divmod(d, kw)
-            ii, jj = kh - 1 - i, kw - 1 - j
-            t = Gp[:, d, ii : ii + H, jj : jj + W, :]
+            t = Gp[(slice(None), d) + _pull_window(d, spec)]
             out = t if out is None else out + t
         return out
     gNp = _pad_hw(gN, ph, pw)
@@ -333,21 +369,33 @@ def _transpose_neighbours(gN: jax.Array, prm: Params, spec: Spec) -> jax.Array:
                 continue
             for o in range(spec.orientations):
                 for d in range(kh * kw):
-                    i, j = divmod(d, kw)
-                    ii, jj = kh - 1 - i, kw - 1 - j
-                    t = m[a, o, :, d, None, None, :] * gNp[a, o : o + 1, ii : ii + H, jj : jj + W, :]
+                    t = m[a, o, :, d, None, None, :] * gNp[(a, slice(o, o + 1)) + _pull_window(d, spec)]
                     out = t if out is None else out + t
-        shape = (spec.sources,) + spec.value_shape[1:]
-        return jnp.zeros(shape, gN.dtype) if out is None else jnp.broadcast_to(out, shape)
+        return _sources_or_zero(out, spec, gN.dtype)
+    return _pull_moves(lambda a, o, sl: gNp[(a,) + sl], spec, gN.dtype)
+
+
+def _sources_or_zero(out: Optional[jax.Array], spec: Spec, dtype) -> jax.Array:
+    """A sum over the rows of V it reads, (O', H, W, B) (zeros when nothing was added)."""
+    shape = (spec.sources,) + spec.value_shape[1:]
+    return jnp.zeros(shape, dtype) if out is None else jnp.broadcast_to(out, shape)
+
+
+def _pull_moves(term, spec: Spec, dtype) -> jax.Array:
+    """dV(o', s') = sum over the moves (a, o) -> (o', d) of ``term(a, o, sl)``, the
+    cotangent of move (a, o) read through ``sl`` = (o : o + 1, s' - d) from padded maps."""
+    H, W = spec.height, spec.width
+    ph, pw = spec.pad
     rows: list[Optional[jax.Array]] = [None] * spec.sources
     for a in range(spec.num_actions):
         for o, entry in enumerate(spec.moves[a]):
             if entry is None:
                 continue
             o2, dr, dc = entry
-            t = gNp[a, o : o + 1, ph - dr : ph - dr + H, pw - dc : pw - dc + W, :]
+            sl = (slice(o, o + 1), slice(ph - dr, ph - dr + H), slice(pw - dc, pw - dc + W), slice(None))
+            t = term(a, o, sl)
             rows[o2] = t if rows[o2] is None else rows[o2] + t
-    zero = jnp.zeros((1,) + spec.value_shape[1:], gN.dtype)
+    zero = jnp.zeros((1,) + spec.value_shape[1:], dtype)
     rows = [zero if r is None else r for r in rows]
     return rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=0)
 
@@ -358,7 +406,7 @@ def _selected_coefficient(idx: jax.Array, prm: Params, spec: Spec) -> jax.Array:
     for a in range(spec.num_actions):
         if not spec.has_successor(a):
             continue
-        c = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
+        c = _action_coefficient(prm, a)
         if prm.legal is not None:
             c = jnp.where(prm.legal[a], c, 0.0)
         out = jnp.where(idx == a, c, 0.0 if out is None else out)
@@ -373,7 +421,6 @@ def _transpose_selected(gsel: jax.Array, idx: jax.Array, prm: Params, spec: Spec
     dV(o', s') = sum_{o, d} P(o', d | idx(o, s' - d), o) gsel(o, s' - d): per shifted read,
     the kernel weight of the chosen action is picked by a chain of selects.
     """
-    H, W = spec.height, spec.width
     kh, kw = spec.kernel
     ph, pw = spec.pad
     gp = _pad_hw(gsel, ph, pw)
@@ -383,10 +430,8 @@ def _transpose_selected(gsel: jax.Array, idx: jax.Array, prm: Params, spec: Spec
         out = None
         for o in range(spec.orientations):
             for d in range(kh * kw):
-                i, j = divmod(d, kw)
-                ii, jj = kh - 1 - i, kw - 1 - j
-                g = gp[o : o + 1, ii : ii + H, jj : jj + W, :]
-                ix = ip[o : o + 1, ii : ii + H, jj : jj + W, :]
+                sl = (slice(o, o + 1),) + _pull_window(d, spec)
+                g, ix = gp[sl], ip[sl]
                 w = None
                 for a in range(spec.num_actions):
                     if spec.has_successor(a):
@@ -394,20 +439,8 @@ def _transpose_selected(gsel: jax.Array, idx: jax.Array, prm: Params, spec: Spec
                 if w is None:
                     continue
                 out = w * g if out is None else out + w * g
-        shape = (spec.sources,) + spec.value_shape[1:]
-        return jnp.zeros(shape, gsel.dtype) if out is None else jnp.broadcast_to(out, shape)
-    rows: list[Optional[jax.Array]] = [None] * spec.sources
-    for a in range(spec.num_actions):
-        for o, entry in enumerate(spec.moves[a]):
-            if entry is None:
-                continue
-            o2, dr, dc = entry
-            sl = (slice(o, o + 1), slice(ph - dr, ph - dr + H), slice(pw - dc, pw - dc + W), slice(None))
-            t = jnp.where(ip[sl] == a, gp[sl], 0.0)
-            rows[o2] = t if rows[o2] is None else rows[o2] + t
-    zero = jnp.zeros((1,) + spec.value_shape[1:], gsel.dtype)
-    rows = [zero if r is None else r for r in rows]
-    return rows[0] if len(rows) == 1 else jnp.concatenate(rows, axis=0)
+        return _sources_or_zero(out, spec, gsel.dtype)
+    return _pull_moves(lambda a, o, sl: jnp.where(ip[sl] == a, gp[sl], 0.0), spec, gsel.dtype)
 
 
 def _motion_grad(gN: jax.Array, xp: jax.Array, prm: Params, spec: Spec) -> jax.Array:
@@ -565,20 +598,17 @@ def forward(
     out = _last_backup(V, prm, spec)
     if not residuals:
         return out, None
-    # store: (inputs of the first segment, inputs of the others (full, seg, ...), V_{K-1},
-    # Q_K); recompute: (None, first inputs of the other segments (full, ...), V_{K-1}, Q_K,
-    # V_0)
-    return out, (first, rest, V, out[1], V0 if memory == "recompute" else None)
+    return out, Residuals(first, rest, V, out[1], V0 if memory == "recompute" else None)
 
 
-def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry, prm: Params, spec: Spec):
+def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry: ReverseCarry, prm: Params, spec: Spec):
     """Backpropagate through the backups whose inputs are Vs[count-1], ..., Vs[0]
-    (one-hot dQ = onehot(idx) * dV' each), carry = (dV', accR, accG, accP, pending)."""
+    (one-hot dQ = onehot(idx) * dV' each)."""
     if count == 0:
         return carry
     coef = _coefficient(prm, spec, Vs.dtype)
 
-    def body(j, carry):
+    def body(j, carry: ReverseCarry) -> ReverseCarry:
         gV, accR, accG, accP, pending = carry
         i = count - 1 - j
         # padding the stored V materialises it: the fused loops below read a plain buffer
@@ -595,7 +625,7 @@ def _reverse(Vs: jax.Array, idxs: jax.Array, count: int, carry, prm: Params, spe
             accP = accP + _motion_grad(*pending, prm, spec)
             pending = (jnp.where(onehot, gV[None] * coef, 0.0), xp)
         gV = _transpose_selected(gsel, idx, prm, spec)
-        return gV, accR, accG, accP, pending
+        return ReverseCarry(gV, accR, accG, accP, pending)
 
     return lax.fori_loop(0, count, body, carry)
 
@@ -604,31 +634,23 @@ def _segment_argmax(Vs: jax.Array, prm: Params, spec: Spec) -> jax.Array:
     """Argmax actions of all backups whose inputs are Vs (L, O', H, W, B), in one pass
     (3D with shared kernels: N through one matrix product, as in ``_neighbours_stacked``)."""
     xps = pad_value(Vs, spec)
-    if spec.kind == "dense" and spec.orientations > 1 and prm.motion.shape[-1] == 1:
-        A, O, P = spec.num_actions, spec.orientations, spec.sources
+    if _shared_3d(prm, spec, xps.ndim, 5):
         win = _windows(xps, spec)  # each (L, O', H, W, B)
         L = Vs.shape[0]
-        m = (prm.motion[..., 0] * _successor_mask(spec, Vs.dtype)[..., 0]).reshape(A * O, P * len(win))
-        S = jnp.stack(win, axis=2).reshape(L, P * len(win), -1)
-        N = jnp.einsum("xy,lyn->lxn", m, S).reshape((L,) + spec.map_shape)
-        qs = []
-        for a in range(A):
-            coef = prm.gamma if prm.available is None else prm.gamma * prm.available[a]
-            q = prm.reward[a] + coef * N[:, a] if spec.has_successor(a) else jnp.broadcast_to(prm.reward[a], N[:, a].shape)
-            if prm.legal is not None:
-                q = jnp.where(prm.legal[a], q, -jnp.inf)
-            qs.append(q)
-        return first_argmax(qs)
+        S = jnp.stack(win, axis=2).reshape(L, spec.sources * len(win), -1)
+        N = jnp.einsum("xy,lyn->lxn", _motion_matrix(prm, spec, Vs.dtype), S).reshape((L,) + spec.map_shape)
+        ns = [N[:, a] if spec.has_successor(a) else None for a in range(spec.num_actions)]
+        return first_argmax(_q_of_neighbours(ns, prm, (L,) + spec.value_shape))
     return first_argmax(_q_list(xps, prm, spec))
 
 
-def _segment_backward(Vs: jax.Array, carry, prm: Params, spec: Spec):
+def _segment_backward(Vs: jax.Array, carry: ReverseCarry, prm: Params, spec: Spec) -> ReverseCarry:
     """All backups of one segment (inputs Vs), last first."""
     idxs = _segment_argmax(Vs, prm, spec)
     return _reverse(Vs, idxs, Vs.shape[0], carry, prm, spec)
 
 
-def _last_backup_grads(V: jax.Array, Q: jax.Array, gV, gQ, prm: Params, spec: Spec):
+def _last_backup_grads(V: jax.Array, Q: jax.Array, gV, gQ, prm: Params, spec: Spec) -> ReverseCarry:
     """The K-th backup (input V, output Q), whose returned Q carries the cotangent gQ:
     dQ = gQ + onehot * dV_K. Returns the carry of the reverse loop over the others."""
     xp = pad_value(V, spec)
@@ -644,13 +666,15 @@ def _last_backup_grads(V: jax.Array, Q: jax.Array, gV, gQ, prm: Params, spec: Sp
         pending = (gN, xp)
         shape = jax.eval_shape(lambda: _motion_grad(gN, xp, prm, spec))
         accP = jnp.zeros(shape.shape, shape.dtype)
-    return (_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
+    return ReverseCarry(_transpose_neighbours(gN, prm, spec), accR, accG, accP, pending)
 
 
-def _reverse_segments(carry, segment_backward, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
+def _reverse_segments(carry: ReverseCarry, segment_backward, res: Residuals, prm: Params, spec: Spec,
+                      iterations: int, memory: str) -> ReverseCarry:
     """Run ``segment_backward(Vs, carry)`` over the segments of backups 1..K-1, last
     first; "recompute" re-derives each segment's inputs from its stored first one."""
     rem, seg, full = _segments(iterations - 1)
+    first = res.first
     if full:
         if memory == "store":
             step = lambda carry, Vs: (segment_backward(Vs, carry), None)
@@ -660,22 +684,23 @@ def _reverse_segments(carry, segment_backward, first, rest, V0, prm: Params, spe
                 _, Vs = _run_keeping_inputs(start, prm, spec, seg)
                 return segment_backward(Vs, carry), None
 
-        carry = lax.scan(step, carry, rest, reverse=True)[0]
+        carry = lax.scan(step, carry, res.rest, reverse=True)[0]
     if rem:
         if memory == "recompute":
-            _, first = _run_keeping_inputs(V0, prm, spec, rem)
+            _, first = _run_keeping_inputs(res.v0, prm, spec, rem)
         carry = segment_backward(first, carry)
     return carry
 
 
-def _reverse_xla(carry, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
-    """(dV_0, accR, accG, finished accP) through backups K-1..1 in XLA (``_reverse``)."""
+def _reverse_xla(carry: ReverseCarry, res: Residuals, prm: Params, spec: Spec, iterations: int,
+                 memory: str) -> ReverseCarry:
+    """The carry at V_0 (dV_0, finished d_motion) through backups K-1..1 in XLA (``_reverse``)."""
     segment_backward = lambda Vs, carry: _segment_backward(Vs, carry, prm, spec)
-    carry = _reverse_segments(carry, segment_backward, first, rest, V0, prm, spec, iterations, memory)
-    gV, accR, accG, accP, pending = carry
-    if pending is not None:
-        accP = _finish_motion_grad(accP + _motion_grad(*pending, prm, spec))
-    return gV, accR, accG, accP
+    carry = _reverse_segments(carry, segment_backward, res, prm, spec, iterations, memory)
+    if carry.pending is None:
+        return carry
+    accP = _finish_motion_grad(carry.d_motion + _motion_grad(*carry.pending, prm, spec))
+    return carry._replace(d_motion=accP, pending=None)
 
 
 def _uses_native(prm: Params, spec: Spec) -> bool:
@@ -684,7 +709,8 @@ def _uses_native(prm: Params, spec: Spec) -> bool:
             and _native.supports(spec.num_actions, spec.kernel) and _native.enabled())
 
 
-def _reverse_native(carry, first, rest, V0, prm: Params, spec: Spec, iterations: int, memory: str):
+def _reverse_native(carry: ReverseCarry, res: Residuals, prm: Params, spec: Spec, iterations: int,
+                    memory: str) -> ReverseCarry:
     """``_reverse_xla`` with each segment's reverse loop in one native call (CPU, 2D),
     which recomputes each backup's argmax from its stored input."""
     gV, accR, accG, accP, pending = carry
@@ -695,33 +721,32 @@ def _reverse_native(carry, first, rest, V0, prm: Params, spec: Spec, iterations:
     maps = lambda x: jnp.broadcast_to(x, spec.map_shape).reshape(A, H, W, B)
     motion = (prm.motion * _successor_mask(spec, dtype)).reshape(A, D, -1)
     coef, reward = maps(_coefficient(prm, spec, dtype)), maps(prm.reward)
-    flat = (gV.reshape(H, W, B), accR.reshape(A, H, W, B), accG.reshape(A, H, W, B), accP.reshape(A, D, B))
+    flat = ReverseCarry(gV.reshape(H, W, B), accR.reshape(A, H, W, B), accG.reshape(A, H, W, B), accP.reshape(A, D, B))
 
-    def segment_backward(Vs, c, early=None):
+    def segment_backward(Vs, c: ReverseCarry, early=None) -> ReverseCarry:
         early = None if early is None else early.reshape(-1, H, W, B)
-        return _native.reverse_2d(
-            Vs.reshape(-1, H, W, B), reward, motion, coef, *c, kernel=spec.kernel, terminal=spec.terminal, early=early
-        )
+        return ReverseCarry(*_native.reverse_2d(
+            Vs.reshape(-1, H, W, B), reward, motion, coef, c.dV, c.d_reward, c.d_coefficient, c.d_motion,
+            kernel=spec.kernel, terminal=spec.terminal, early=early,
+        ))
 
     if memory == "store":  # all stored segments in one call (same numbers: lanes are independent)
-        if rest is not None:
-            flat = segment_backward(rest.reshape((-1,) + rest.shape[2:]), flat, early=first)
-        elif first is not None:
-            flat = segment_backward(first, flat)
-        gV, accR, accG, accP = flat
+        if res.rest is not None:
+            flat = segment_backward(res.rest.reshape((-1,) + res.rest.shape[2:]), flat, early=res.first)
+        elif res.first is not None:
+            flat = segment_backward(res.first, flat)
     else:
-        gV, accR, accG, accP = _reverse_segments(flat, segment_backward, first, rest, V0, prm, spec, iterations, memory)
-    return (gV.reshape(spec.value_shape), accR.reshape(spec.map_shape), accG.reshape(spec.map_shape),
-            accP.reshape(A, 1, 1, D, B))
+        flat = _reverse_segments(flat, segment_backward, res, prm, spec, iterations, memory)
+    return ReverseCarry(flat.dV.reshape(spec.value_shape), flat.d_reward.reshape(spec.map_shape),
+                        flat.d_coefficient.reshape(spec.map_shape), flat.d_motion.reshape(A, 1, 1, D, B))
 
 
-def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residuals, cotangents):
+def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residuals: Optional[Residuals], cotangents):
     """Cotangents (Params, dv0) of ``forward``'s outputs (see the module docstring)."""
     gV, gQ = cotangents
     dtype = prm.reward.dtype
     gV = jnp.broadcast_to(jnp.asarray(gV, dtype), spec.value_shape)
     gQ = jnp.broadcast_to(jnp.asarray(gQ, dtype), spec.map_shape)
-    V0 = None
     if iterations == 0:  # outputs: V_0 and Q_0 = R
         dQ = gQ
         if v0 is None:  # V_0 = max_a R
@@ -731,16 +756,16 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
             dQ = jnp.where(prm.legal, dQ, 0.0)
         accR, accG, accP = dQ, jnp.zeros(spec.map_shape, dtype), None
     else:
-        first, rest, V_last, Q_last, V0 = residuals
-        carry = _last_backup_grads(V_last, Q_last, gV, gQ, prm, spec)
-        args = (carry, first, rest, V0, prm)
+        carry = _last_backup_grads(residuals.last_input, residuals.last_q, gV, gQ, prm, spec)
+        args = (carry, residuals, prm)
         static = dict(spec=spec, iterations=iterations, memory=memory)
         if _uses_native(prm, spec):
-            gV, accR, accG, accP = lax.platform_dependent(
+            carry = lax.platform_dependent(
                 *args, cpu=partial(_reverse_native, **static), default=partial(_reverse_xla, **static)
             )
         else:
-            gV, accR, accG, accP = _reverse_xla(*args, **static)
+            carry = _reverse_xla(*args, **static)
+        gV, accR, accG, accP, _ = carry
     dv0 = None
     if v0 is not None:
         dv0 = _sum_to(gV, jnp.shape(v0))
@@ -768,7 +793,7 @@ def backward(prm: Params, v0, spec: Spec, iterations: int, memory: str, residual
     return Params(d_motion, d_available, d_reward, d_gamma, None), dv0
 
 
-def make_loop(spec: Spec, iterations: int, memory: str, has_v0: bool):
+def make_loop(spec: Spec, iterations: int, memory: str):
     """custom_vjp function (prm, v0) -> (V_K, Q_K) running ``iterations`` backups."""
 
     @jax.custom_vjp

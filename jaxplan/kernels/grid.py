@@ -235,7 +235,7 @@ class _Problem:
         if self.iterations is None:
             V, Q = _engine.fixed_point(prm, v0, spec)
         elif differentiable:
-            V, Q = _engine.make_loop(spec, self.iterations, self.memory, v0 is not None)(prm, v0)
+            V, Q = _engine.make_loop(spec, self.iterations, self.memory)(prm, v0)
         else:
             (V, Q), _ = _engine.forward(prm, v0, spec, self.iterations, self.memory, residuals=False)
         return self.outputs(spec, V, Q, out_where)
