@@ -339,17 +339,41 @@ def _unbatched_function(problem: _Problem):
 # --------------------------------------------------------------------------- public API
 
 
-def _prepare_dense(motion, available, reward, gamma, v0):
-    reward = jnp.asarray(reward)
+def _present_arrays(**given) -> tuple[list[jax.Array], list[str]]:
+    """(arrays, names) of the array arguments given (None: absent), in call order: the
+    reward floating (integers become float32), ``legal`` bool, the others in the
+    reward's dtype."""
+    reward = jnp.asarray(given["reward"])
     if not jnp.issubdtype(reward.dtype, jnp.floating):
         reward = reward.astype(jnp.float32)
-    dtype = reward.dtype
-    arrays = [jnp.asarray(motion, dtype), jnp.asarray(available, dtype), reward, jnp.asarray(gamma, dtype)]
-    names = ["motion", "available", "reward", "gamma"]
-    if v0 is not None:
-        arrays.append(jnp.asarray(v0, dtype))
-        names.append("v0")
+    arrays, names = [], []
+    for name, x in given.items():
+        if x is None:
+            continue
+        dtype = bool if name == "legal" else reward.dtype
+        arrays.append(reward if name == "reward" else jnp.asarray(x, dtype))
+        names.append(name)
     return arrays, names
+
+
+def _solve(problem: _Problem, arrays: list[jax.Array], batched: bool) -> tuple[jax.Array, jax.Array]:
+    """(V, Q) of a problem set up by ``_dense_problem`` / ``_plain_problem``. Batched: the
+    maps carry the batch last; a scalar gamma and shared motion kernels carry none."""
+    if not batched:
+        return _unbatched_function(problem)(*arrays)
+    shared_rank = {"gamma": 0, "motion": 5 if problem.is3d else 3}
+    wheres = ["none" if x.ndim == shared_rank.get(n) else "last" for n, x in zip(problem.names, arrays)]
+    return problem.run(arrays, wheres, "last")
+
+
+def _dense_problem(motion, available, reward, gamma, iterations, terminal_action, v0, memory, batched):
+    """The checked ``_Problem`` of a ``grid_value_iteration[_batched]`` call, and its arrays."""
+    _check(iterations, memory)
+    arrays, names = _present_arrays(motion=motion, available=available, reward=reward, gamma=gamma, v0=v0)
+    is3d = arrays[2].ndim == 4 + batched
+    _validate_dense(arrays, names, is3d, batched)
+    terminal = _terminal_index(terminal_action, arrays[2].shape[0])
+    return _Problem("dense", names, is3d, iterations, memory, terminal, None), arrays
 
 
 def _terminal_index(terminal_action, num_actions):
@@ -387,13 +411,8 @@ def grid_value_iteration(
     Returns:
       (V, Q): V of shape (H, W) / (O, H, W), Q of the shape of ``reward``.
     """
-    _check(iterations, memory)
-    arrays, names = _prepare_dense(motion, available, reward, gamma, v0)
-    is3d = arrays[2].ndim == 4
-    _validate_dense(arrays, names, is3d, batched=False)
-    terminal = _terminal_index(terminal_action, arrays[2].shape[0])
-    problem = _Problem("dense", names, is3d, iterations, memory, terminal, None)
-    return _unbatched_function(problem)(*arrays)
+    problem, arrays = _dense_problem(motion, available, reward, gamma, iterations, terminal_action, v0, memory, False)
+    return _solve(problem, arrays, batched=False)
 
 
 @partial(jax.jit, static_argnames=("iterations", "terminal_action", "memory"))
@@ -418,17 +437,8 @@ def grid_value_iteration_batched(
     Returns:
       (V, Q): (H, W, B) / (O, H, W, B) and the shape of ``reward``.
     """
-    _check(iterations, memory)
-    arrays, names = _prepare_dense(motion, available, reward, gamma, v0)
-    is3d = arrays[2].ndim == 5
-    _validate_dense(arrays, names, is3d, batched=True)
-    terminal = _terminal_index(terminal_action, arrays[2].shape[0])
-    problem = _Problem("dense", names, is3d, iterations, memory, terminal, None)
-    wheres = []
-    for n, x in zip(names, arrays):
-        shared = (n == "motion" and x.ndim == (5 if is3d else 3)) or (n == "gamma" and x.ndim == 0)
-        wheres.append("none" if shared else "last")
-    return problem.run(arrays, wheres, "last")
+    problem, arrays = _dense_problem(motion, available, reward, gamma, iterations, terminal_action, v0, memory, True)
+    return _solve(problem, arrays, batched=True)
 
 
 def _validate_dense(arrays, names, is3d, batched):
@@ -451,25 +461,10 @@ def _validate_dense(arrays, names, is3d, batched):
         raise ValueError(f"3D motion {motion.shape} does not match maps {reward.shape}")
 
 
-def _prepare_plain(moves, available, reward, gamma, legal, v0):
-    reward = jnp.asarray(reward)
-    if not jnp.issubdtype(reward.dtype, jnp.floating):
-        reward = reward.astype(jnp.float32)
-    dtype = reward.dtype
-    arrays, names = [reward, jnp.asarray(gamma, dtype)], ["reward", "gamma"]
-    if available is not None:
-        arrays.append(jnp.asarray(available, dtype))
-        names.append("available")
-    if legal is not None:
-        arrays.append(jnp.asarray(legal, bool))
-        names.append("legal")
-    if v0 is not None:
-        arrays.append(jnp.asarray(v0, dtype))
-        names.append("v0")
-    return arrays, names
-
-
-def _plain_problem(moves, arrays, names, iterations, memory, batched):
+def _plain_problem(moves, available, reward, gamma, iterations, legal, v0, memory, batched):
+    """The checked ``_Problem`` of a ``plain_value_iteration[_batched]`` call, and its arrays."""
+    _check(iterations, memory)
+    arrays, names = _present_arrays(reward=reward, gamma=gamma, available=available, legal=legal, v0=v0)
     is3d = not _is_2d_moves(moves)
     norm = _normalise_moves(moves)
     rank = (4 if is3d else 3) + batched
@@ -479,7 +474,7 @@ def _plain_problem(moves, arrays, names, iterations, memory, batched):
             raise ValueError(f"{n} must have rank {want} (broadcastable), got shape {x.shape}")
     if arrays[0].shape[0] != len(norm):
         raise ValueError(f"reward has {arrays[0].shape[0]} actions, moves {len(norm)}")
-    return _Problem("moves", names, is3d, iterations, memory, None, norm)
+    return _Problem("moves", names, is3d, iterations, memory, None, norm), arrays
 
 
 @partial(jax.jit, static_argnames=("moves", "iterations", "memory"))
@@ -515,10 +510,8 @@ def plain_value_iteration(
     Returns:
       (V, Q) of shapes (H, W) / (O, H, W) and (A, H, W) / (A, O, H, W).
     """
-    _check(iterations, memory)
-    arrays, names = _prepare_plain(moves, available, reward, gamma, legal, v0)
-    problem = _plain_problem(moves, arrays, names, iterations, memory, batched=False)
-    return _unbatched_function(problem)(*arrays)
+    problem, arrays = _plain_problem(moves, available, reward, gamma, iterations, legal, v0, memory, False)
+    return _solve(problem, arrays, batched=False)
 
 
 @partial(jax.jit, static_argnames=("moves", "iterations", "memory"))
@@ -534,8 +527,5 @@ def plain_value_iteration_batched(
 ) -> tuple[jax.Array, jax.Array]:
     """``plain_value_iteration`` with a trailing batch axis on the maps (size B or 1),
     gamma scalar or (B,), v0 (H, W, B) / (O, H, W, B)."""
-    _check(iterations, memory)
-    arrays, names = _prepare_plain(moves, available, reward, gamma, legal, v0)
-    problem = _plain_problem(moves, arrays, names, iterations, memory, batched=True)
-    wheres = ["none" if (n == "gamma" and x.ndim == 0) else "last" for n, x in zip(names, arrays)]
-    return problem.run(arrays, wheres, "last")
+    problem, arrays = _plain_problem(moves, available, reward, gamma, iterations, legal, v0, memory, True)
+    return _solve(problem, arrays, batched=True)
