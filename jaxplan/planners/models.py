@@ -180,7 +180,24 @@ def _initial_value(default: jax.Array, v0: Optional[jax.Array], warm: Optional[j
     return jnp.where(w, v0.astype(default.dtype), default)
 
 
-class CALVIN(nn.Module):
+class Planner(nn.Module):
+    """What every planner is called with: ``planner(maps, v0=None, warm=None,
+    iterations=None) -> Plan`` for maps (B, H, W, C); ``v0`` (the ``value`` of an earlier
+    plan) warm-starts the samples where ``warm`` (B,) is true (all if ``warm`` is None; a
+    planner without a value map ignores it); ``iterations`` overrides the ``iterations``
+    field. Each planner defines ``plan(maps, v0, warm, K)``."""
+
+    def __call__(
+        self,
+        maps: jax.Array,
+        v0: Optional[jax.Array] = None,
+        warm: Optional[jax.Array] = None,
+        iterations: Optional[int] = None,
+    ) -> Plan:
+        return self.plan(maps, v0, warm, self.iterations if iterations is None else iterations)
+
+
+class CALVIN(Planner):
     """CALVIN (thesis sec. "Collision Avoidance Long-term Value Iteration Network").
 
     Availability: Conv3x3(C -> hidden) -> ReLU -> Conv1x1(hidden -> (A + 1) * O'), O' = 1 in
@@ -220,13 +237,7 @@ class CALVIN(nn.Module):
         return logits, P
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         A, O = self.num_actions, self.num_orientations
         B, H, W, _ = maps.shape
         h = nn.relu(Conv(self.hidden, (3, 3), name="availability_hidden")(maps))
@@ -247,14 +258,13 @@ class CALVIN(nn.Module):
         batch_first = lambda x: jnp.moveaxis(x, -1, 0)
         batch_last = lambda x: jnp.moveaxis(x, 0, -1)
         V_init = _initial_value(batch_first(R.max(axis=0)), v0, warm)
-        K = self.iterations if iterations is None else iterations
         V, Q = grid_value_iteration_batched(P, available, R, self.gamma, iterations=K,
                                             terminal_action=self.terminal_action, v0=batch_last(V_init))
         return Plan(scores=batch_first(Q), value=batch_first(V), reward=batch_first(R.max(axis=0)),
                     availability_logits=batch_first(avail_logits), motion_logits=motion_logits)
 
 
-class VIN(nn.Module):
+class VIN(Planner):
     """Value Iteration Network (Tamar et al. 2016; thesis eq. calvin/background/vin).
 
     Reward: Conv3x3(C -> hidden) -> Conv1x1(hidden -> 1) (no ReLU, as in the CALVIN
@@ -282,13 +292,7 @@ class VIN(nn.Module):
     gamma: float = 0.99
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         A, O, L = self.num_actions, self.num_orientations, self.q_channels
         B, H, W, _ = maps.shape
         h = Conv(self.hidden, (3, 3), torch_init=True, name="reward_hidden")(maps)
@@ -301,7 +305,6 @@ class VIN(nn.Module):
         to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
         q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r) + b_r[:, None, None, None])
         default = q_reward.max(axis=1)  # (O, H, W, B): V_0 = max_l conv_r(R)
-        K = self.iterations if iterations is None else iterations
         if K > 0:  # every backup adds gamma * conv_v(V) with its bias: R_l = conv_r(R)_l + gamma b_v[l]
             q_reward = q_reward + self.gamma * to_q(b_v[:, None, None, None])
         if v0 is not None:
@@ -331,7 +334,7 @@ class VIN(nn.Module):
         return Plan(scores=scores, value=value, reward=reward_map)
 
 
-class GPPN(nn.Module):
+class GPPN(Planner):
     """Gated Path Planning Network (Lee et al. 2018), planners.md "GPPN".
 
     h = Conv3x3(C -> hidden); h_0, c_0 = two separate Conv3x3(hidden -> hidden) of h. Then
@@ -347,13 +350,7 @@ class GPPN(nn.Module):
     kernel_size: int = 9
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         del v0, warm
         A, O, D, F = self.num_actions, self.num_orientations, self.hidden, self.kernel_size
         B, H, W, _ = maps.shape
@@ -377,7 +374,6 @@ class GPPN(nn.Module):
             h = jax.nn.sigmoid(o) * jnp.tanh(c)
             return (h, c), None
 
-        K = self.iterations if iterations is None else iterations
         (h, c), _ = jax.lax.scan(lstm_step, (h, c), None, length=max(K - 1, 0))
         scores = Conv(A * O, (1, 1), name="policy")(h.reshape(B, H, W, D))
         scores = scores.reshape(B, H, W, A, O).transpose(0, 3, 4, 1, 2)  # (B, A, O, H, W)
@@ -398,7 +394,7 @@ def make_model(
     vin_q_channels: int = 40,
     gppn_kernel: int = 9,
     gamma: float = 0.99,
-) -> nn.Module:
+) -> Planner:
     """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4)."""
     A = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
     O = grid.NUM_ORIENTATIONS if embodied else 1
