@@ -8,7 +8,7 @@ batch of 15x15 maps (``size``, ``iterations`` options):
   the target only, with reward 0), else -inf; V = max_a Q; gamma = 1, V_0 = -1e6.
 - ``calvin-2d`` / ``calvin-2d-5x5``: CALVIN's backup with learned 3x3 / 5x5 motion kernels
   (softmax of 10 N(0, 1) over the offsets), 9 actions, availability in (0, 1), random
-  rewards, done = terminal, gamma = 0.99 (planners.md, CALVIN).
+  rewards, done = terminal, gamma = 0.99 (docs/reference.md#planners).
 - ``calvin-embodied``: 8 orientations, 5 actions, kernels (5, 8, 8, 3, 3) (3D form).
 
 Algorithms: ``jax`` (``jaxplan.kernels``, batch-last entry points), ``numpy`` (the same
@@ -159,8 +159,8 @@ def make_problem(setting: str, batch: int, size: int, seed: int = 0) -> dict[str
 @dataclass(frozen=True)
 class Timing:
     """Timed runs after one warm-up run: at least ``repeats`` of them, and more until
-    ``min_seconds`` have passed (at most ``MAX_REPEATS``): a median of 3 runs of a few
-    milliseconds moved by 2x from one run of the suite to the next on this machine."""
+    ``min_seconds`` have passed (at most ``MAX_REPEATS``): on a shared machine a median of
+    3 short runs moves a lot from one run of the suite to the next."""
 
     repeats: int
     min_seconds: float = 0.0
@@ -183,8 +183,8 @@ def median_seconds(run: Callable[[], Any], timing: Timing) -> float:
 def paired_seconds(first: Callable[[], Any], second: Callable[[], Any], timing: Timing) -> tuple[float, float, float]:
     """(median seconds of ``first``, of ``second``, median of second / first per round):
     the two alternate, one round after another, so that a ratio between them is measured
-    under the same machine load (on a shared VM the speed drifts by 2-4x over minutes,
-    and two medians taken one after the other can land in different phases)."""
+    under the same machine load (on a shared machine the speed drifts over minutes, and
+    two medians taken one after the other can land in different phases)."""
     first(), second()  # warm-up
     a: list[float] = []
     b: list[float] = []

@@ -15,7 +15,7 @@ Programs (``PROGRAMS``):
 - ``env-rollout``: env-speed's measured program (random policy, AutoReset and
   EpisodeStatistics, observation consumed) for one registry environment.
 
-Run (CPU; under a minute each)::
+Run (CPU)::
 
     .venv/bin/python -m benchmarks.profile_ops calvin-grad --batch 128
     .venv/bin/python -m benchmarks.profile_ops env-rollout --env Maze-v0 --batch 4096 --steps 50
@@ -23,7 +23,7 @@ Run (CPU; under a minute each)::
 Prints a markdown table (ms per call, share of the summed op time, count per call), and
 with ``--out FILE.md`` also writes it (atomically) with provenance. Wall time per call
 (best of ``--runs`` untraced calls) is reported beside the summed op time: the two differ
-by the runtime's scheduling and, on CPU, by ops that run in parallel on the two cores.
+by the runtime's scheduling and, on CPU, by ops that run in parallel on several cores.
 """
 
 from __future__ import annotations

@@ -190,9 +190,9 @@ def _neighbours(xp: jax.Array, prm: Params, spec: Spec) -> list[Optional[jax.Arr
     """[N_a for a in actions] from a padded V (each (..., O, H, W, B); None = no successor).
 
     3D with shared kernels: ``_neighbours_matmul``. Its elementwise form is A * O' * D
-    multiply-adds written out (2880 for VIN's 40 channels over 8 orientations): embodied
-    VIN's gradient compiled in 33 s instead of 14 and ran 1.5 times slower (batch 32,
-    15x15, K = 20, 10 channels); embodied CALVIN's likewise (16 s against 7, 1.6 times)."""
+    multiply-adds written out (2880 for VIN's 40 channels over 8 orientations), which the
+    embodied planners' gradients compile and run more slowly than the one matrix product
+    (kernel-speed's calvin-embodied setting times it: ``jaxplan bench kernel-speed``)."""
     H, W = spec.height, spec.width
     out: list[Optional[jax.Array]] = []
     if _shared_3d(prm, spec, xp.ndim, 4):
@@ -263,9 +263,10 @@ def max_chain(qs: list[jax.Array]) -> jax.Array:
     """max_a Q_a as a chain of compare-and-selects, not ``jnp.maximum``.
 
     XLA's maximum propagates NaN, which XLA:CPU compiles to extra compares and blends per
-    element: the plain 9-move backup at batch 1024 runs 1.6 times faster this way (same
-    bits for finite and -inf values, which is what a backup sees; a NaN Q_a for a > 0 is
-    skipped rather than propagated, but still shows in the returned Q)."""
+    element, a large share of a cheap backup such as the plain 9-move one (kernel-speed's
+    plain-9: ``jaxplan bench kernel-speed``). The chain gives the same bits for finite and
+    -inf values, which is what a backup sees; a NaN Q_a for a > 0 is skipped rather than
+    propagated, but still shows in the returned Q."""
     out = qs[0]
     for q in qs[1:]:
         out = jnp.where(q > out, q, out)
@@ -521,9 +522,9 @@ def _run_segments(V: jax.Array, prm: Params, spec: Spec, length: int) -> jax.Arr
     return V
 
 
-# Smallest batch for the native forward loop: one lane of its 8-lane blocks (AVX2) ran 0.8
-# times as fast as XLA's loop, 4 lanes 2.5 times, 1024 lanes 1.7 times (plain 9-move
-# backup, 15x15, K = 60, paired in one process on the 2-core AMD EPYC).
+# Smallest batch for the native forward loop: with a single useful lane in its blocks of
+# lanes it is slower than XLA's loop, from a few lanes on faster (kernel-speed's plain-9
+# setting times it, ``JAXPLAN_NATIVE=0`` XLA's loop: ``jaxplan bench kernel-speed``).
 NATIVE_MOVES_MIN_BATCH = 4
 
 

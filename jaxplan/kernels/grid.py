@@ -51,7 +51,7 @@ from jax.custom_batching import custom_vmap
 from jaxplan.kernels import _engine
 from jaxplan.kernels._engine import MEMORY_STRATEGIES, Params, Spec
 
-# The 9 grid actions (planners.md / envs.grid.MOVES): 8 moves as (drow, dcol), then done.
+# The 9 grid actions (docs/reference.md#planners): 8 moves as (drow, dcol), then done.
 GRID_MOVES: tuple = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), None)
 
 

@@ -1,4 +1,5 @@
-"""Imitation losses of the differentiable planners (thesis sec. "Training", planners.md).
+"""Imitation losses of the differentiable planners (thesis, sec:calvin/method/train_loss;
+docs/reference.md#planners).
 
 A training sample is one time step t of one expert episode: the map as observed at t, and
 the episode's poses and expert actions (padded to a common length T). With CE the softmax

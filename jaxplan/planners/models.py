@@ -4,10 +4,10 @@ Every model maps a batch of observation maps ``(B, H, W, C)`` (channels last, as
 ``envs.navigation`` returns them) to a :class:`Plan`: action scores at every state, shape
 ``(B, A, H, W)`` in 2D or ``(B, A, O, H, W)`` embodied (``O = 8`` orientations, states
 ``(o, row, col)``), read out at the agent's pose and trained with a cross-entropy against the
-expert action. Hyper-parameters follow planners.md (the reference implementations) and the
-thesis, chapter "Towards real-world navigation with deep differentiable planners".
+expert action. Hyper-parameters follow the reference implementations
+(docs/reference.md#planners) and the thesis (chapter:calvin).
 
-Iteration count convention (planners.md, "Ambiguities"): ``iterations = K`` means K
+Iteration count convention (docs/reference.md#planners): ``iterations = K`` means K
 backups after the initial evaluation (Q_0 from the reward alone), i.e. K + 1 evaluations of
 Q, as in the CALVIN reference code, for all three planners.
 """
@@ -55,9 +55,9 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
 
     Kernels larger than 3x3 with one output channel (GPPN's 9x9 and 5x5 input maps)
     contract the channels first, then add shifted slices (``_shifted_sum``, which has its
-    own gradient): measured here (batch 32, hidden 16), GPPN's forward plus backward pass
-    took half the time or less than with ``lax.conv_general_dilated`` (9x9) or with shifted
-    slices times matrices (5x5). Other kernels are ``patch_conv2d``'s one matrix product.
+    own gradient): GPPN's forward plus backward pass is faster this way than with
+    ``lax.conv_general_dilated`` (9x9) or with shifted slices times matrices (5x5). Other
+    kernels are ``patch_conv2d``'s one matrix product.
     """
     kh, kw, C, F = kernel.shape
     if kh * kw > 9 and F == 1:
@@ -70,8 +70,8 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
 def _shifted_sum(z: jax.Array, kh: int, kw: int) -> jax.Array:
     """y[b, r, c] = sum_{i, j} z[i kw + j, b, r + i - kh//2, c + j - kw//2] (zero outside the
     map), z (kh kw, B, H, W). Its transpose, the gradient below, is the stack of dy shifted the
-    other way. With XLA's own transpose (a pad per offset, then their sum) GPPN's whole
-    gradient took 16.4 s instead of 0.20 s here (batch 32, hidden 16, 9x9)."""
+    other way. XLA's own transpose (a pad per offset, then their sum) makes GPPN's whole
+    gradient far slower with 9x9 kernels."""
     _, _, H, W = z.shape
     ph, pw = kh // 2, kw // 2
     zp = jnp.pad(z, ((0, 0), (0, 0), (ph, ph), (pw, pw)))
@@ -103,10 +103,9 @@ def patch_conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """The 'SAME' (zero padded) cross-correlation of ``conv2d`` as one matrix product:
     y[b, r, c] = patches[b, r, c] @ kernel.reshape(kh kw C, F), with patches[b, r, c] the
     kh x kw window of x around (r, c) flattened in (i, j, channel) order. For the planners'
-    input layers (few input channels, 15x15 maps) XLA on CPU runs the forward plus backward
-    pass of this about 5 times faster than ``lax.conv_general_dilated`` (measured: CALVIN's
-    availability net, 3x3 conv 3 -> 64 then 1x1 conv 64 -> 10, batch 32: 4.1 ms against 20 ms),
-    whose weight gradient is slow at these sizes."""
+    input layers (few input channels, 15x15 maps, e.g. CALVIN's availability net: 3x3 conv
+    3 -> 64 then 1x1 conv 64 -> 10) XLA on CPU runs the forward plus backward pass of this
+    faster than ``lax.conv_general_dilated``, whose weight gradient is slow at these sizes."""
     kh, kw, C, F = kernel.shape
     _, H, W, _ = x.shape
     if kh * kw == 1:
@@ -198,14 +197,16 @@ class Planner(nn.Module):
 
 
 class CALVIN(Planner):
-    """CALVIN (thesis sec. "Collision Avoidance Long-term Value Iteration Network").
+    """CALVIN (thesis, sec:calvin/method).
 
     Availability: Conv3x3(C -> hidden) -> ReLU -> Conv1x1(hidden -> (A + 1) * O'), O' = 1 in
     2D, 8 embodied; A(s, a) = sigmoid(logit_a(s) - logit_threshold(s)).
     Motion: P = softmax(10 W) over the kh x kw offsets (2D, W of shape (A, kh, kw)) or jointly
     over (o', offset) for each (a, o) (embodied, W of shape (A, O, O, kh, kw)).
-    Reward (eq. reward_function): R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
-    Backup (eq. proposed_update): Q = R + gamma * A * N, N = P (*) V (zero padding), N_done = 0,
+    Reward (thesis, eq:calvin/method/reward_function):
+    R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
+    Backup (thesis, eq:calvin/method/proposed_update):
+    Q = R + gamma * A * N, N = P (*) V (zero padding), N_done = 0,
     V = max_a Q, computed by the shared kernel ``jaxplan.kernels.grid_value_iteration_batched``
     (its batch-last entry point; Q_0 = R, V_0 = max_a R or a warm start, then K backups).
     """
@@ -265,7 +266,7 @@ class CALVIN(Planner):
 
 
 class VIN(Planner):
-    """Value Iteration Network (Tamar et al. 2016; thesis eq. calvin/background/vin).
+    """Value Iteration Network (Tamar et al. 2016; thesis, eq:calvin/background/vin).
 
     Reward: Conv3x3(C -> hidden) -> Conv1x1(hidden -> 1) (no ReLU, as in the CALVIN
     repository's VIN). Q = conv_r(R) + gamma * conv_v(V) with Conv3x3 filters to l_q = 40
@@ -335,7 +336,7 @@ class VIN(Planner):
 
 
 class GPPN(Planner):
-    """Gated Path Planning Network (Lee et al. 2018), planners.md "GPPN".
+    """Gated Path Planning Network (Lee et al. 2018; docs/reference.md#planners).
 
     h = Conv3x3(C -> hidden); h_0, c_0 = two separate Conv3x3(hidden -> hidden) of h. Then
     K - 1 steps of x = ConvFxF(h -> 1), (h, c) = LSTMCell(x, (h, c)) with one LSTM cell of

@@ -1,4 +1,5 @@
-"""Training and evaluation of the planners (thesis sec. "Experiment setup", planners.md).
+"""Training and evaluation of the planners (thesis sec. "Experiment setup";
+docs/reference.md#planners).
 
 Imitation of expert shortest paths: Adam (eps 1e-6) after a global-norm clip of 0.1, batches
 of 128 time-step samples, a fixed number of epochs, and the parameters of the epoch with
@@ -32,7 +33,7 @@ from jaxplan.planners.rollout import Rollout, optimal_steps, rollout_pool, succe
 
 LOSSES = ("standard", "reweighted")
 
-# Value-iteration steps K per planner and setting (planners.md / the thesis' choices).
+# Value-iteration steps K per planner and setting (docs/reference.md#planners / the thesis' choices).
 DEFAULT_ITERATIONS = {
     "calvin": {"fully-observable": 100, "partially-observable": 60, "embodied": 20},
     "vin": {"fully-observable": 40, "partially-observable": 20, "embodied": 20},

@@ -21,9 +21,9 @@
 // blocks of kLanes lanes, each run through all L backups with its own cache-resident
 // scratch, and the blocks are spread over XLA's intra-op thread pool. A block's lanes
 // are one machine vector (GCC vector extensions): 16 with AVX-512, 8 otherwise. A
-// 16-lane vector on an AVX2 machine (two registers each) ran the reverse pass 6.7 times
-// slower than 8 lanes (135 against 20 ms a call, batch 128, AMD EPYC): the run-time
-// permute of a two-register vector and the spills of the per-offset arrays. The one-hot
+// 16-lane vector on an AVX2 machine (two registers each) makes the reverse pass far
+// slower than 8 lanes: the run-time permute of a two-register vector and the spills of
+// the per-offset arrays. The one-hot
 // structure of dQ is used through per-lane selects, and for a shared kernel with at most
 // 8 kLanes actions the chosen action's weights are one permute per offset and table of
 // kLanes actions. Per backup there are two passes over the cells: the first recomputes Q
@@ -32,9 +32,10 @@
 // blocks of actions by offsets (the terminal action skipped: it has no kernel). A last
 // terminal action (CALVIN's "done") is skipped in N and the permutes too: its coef is 0,
 // so its gsel is 0. Scratch is aligned to the cache line, and reward, coef, accR and
-// accG are cell-major (a cell's 4 A vectors contiguous). On the AMD EPYC (AVX2) these
-// made the reverse pass about 1.6 times faster for 3x3 kernels and 2.6 times for 5x5 than
-// the one-action-at-a-time, plane-major, unaligned form before (batch 128, one core).
+// accG are cell-major (a cell's 4 A vectors contiguous), so that a cell's loads are
+// aligned and contiguous; a one-action-at-a-time, plane-major, unaligned form is slower,
+// the more so for 5x5 kernels (kernel-speed's calvin-2d and calvin-2d-5x5 settings time
+// this pass: `jaxplan bench kernel-speed`).
 // Each lane's arithmetic is the same whatever the segment lengths, so both memory
 // strategies, which call this per segment or once, give the same numbers.
 

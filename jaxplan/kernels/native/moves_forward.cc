@@ -19,9 +19,10 @@
 // 8 cells and action it is one load of the neighbour, one multiply-add, one
 // sign-extending load of the mask bytes, one blend and one max. R and coef are held per
 // action and lane when they do not vary over the map, else per cell (cell-major, a
-// cell's A vectors contiguous). On the 2-core AMD EPYC (AVX2) this ran 1.7 times as fast
-// as XLA's loop at batch 1024 and 2.5 times at batch 4, and 0.8 times at batch 1 (one
-// useful lane of 8), where _engine keeps XLA's loop.
+// cell's A vectors contiguous). This beats XLA's loop from a few lanes on, but not with
+// one useful lane in a block (batch 1), where _engine keeps XLA's loop
+// (NATIVE_MOVES_MIN_BATCH; kernel-speed's plain-9 setting times both:
+// `jaxplan bench kernel-speed`).
 
 #include <algorithm>
 #include <cmath>
@@ -41,8 +42,8 @@ constexpr int kMaxMoves = 64;
 
 // q where the lane's mask byte (0 / -1) is set, else -inf: one sign-extending load and one
 // blend on the sign bit. (GCC's generic __builtin_convertvector of a byte vector goes
-// through the integer registers, and its "m ? q : ninf" compares m with zero first: the
-// backup ran 4 times slower than XLA's with both.)
+// through the integer registers, and its "m ? q : ninf" compares m with zero first: with
+// both, the backup is slower than XLA's.)
 inline vf Legal(const int8_t* m, vf q, vf ninf) {
 #if defined(__AVX512F__)
   const __m512i w = _mm512_cvtepi8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(m)));
