@@ -339,16 +339,16 @@ def _unbatched_function(problem: _Problem):
 # --------------------------------------------------------------------------- public API
 
 
-def _present_arrays(**given) -> tuple[list[jax.Array], list[str]]:
-    """(arrays, names) of the array arguments given (None: absent), in call order: the
-    reward floating (integers become float32), ``legal`` bool, the others in the
-    reward's dtype."""
+def _present_arrays(optional: tuple[str, ...], **given) -> tuple[list[jax.Array], list[str]]:
+    """(arrays, names) of the array arguments given, in call order, less the ``optional``
+    ones given as None: the reward floating (integers become float32), ``legal`` bool,
+    the others in the reward's dtype."""
     reward = jnp.asarray(given["reward"])
     if not jnp.issubdtype(reward.dtype, jnp.floating):
         reward = reward.astype(jnp.float32)
     arrays, names = [], []
     for name, x in given.items():
-        if x is None:
+        if x is None and name in optional:
             continue
         dtype = bool if name == "legal" else reward.dtype
         arrays.append(reward if name == "reward" else jnp.asarray(x, dtype))
@@ -369,7 +369,7 @@ def _solve(problem: _Problem, arrays: list[jax.Array], batched: bool) -> tuple[j
 def _dense_problem(motion, available, reward, gamma, iterations, terminal_action, v0, memory, batched):
     """The checked ``_Problem`` of a ``grid_value_iteration[_batched]`` call, and its arrays."""
     _check(iterations, memory)
-    arrays, names = _present_arrays(motion=motion, available=available, reward=reward, gamma=gamma, v0=v0)
+    arrays, names = _present_arrays(("v0",), motion=motion, available=available, reward=reward, gamma=gamma, v0=v0)
     is3d = arrays[2].ndim == 4 + batched
     _validate_dense(arrays, names, is3d, batched)
     terminal = _terminal_index(terminal_action, arrays[2].shape[0])
@@ -464,7 +464,9 @@ def _validate_dense(arrays, names, is3d, batched):
 def _plain_problem(moves, available, reward, gamma, iterations, legal, v0, memory, batched):
     """The checked ``_Problem`` of a ``plain_value_iteration[_batched]`` call, and its arrays."""
     _check(iterations, memory)
-    arrays, names = _present_arrays(reward=reward, gamma=gamma, available=available, legal=legal, v0=v0)
+    arrays, names = _present_arrays(
+        ("available", "legal", "v0"), reward=reward, gamma=gamma, available=available, legal=legal, v0=v0
+    )
     is3d = not _is_2d_moves(moves)
     norm = _normalise_moves(moves)
     rank = (4 if is3d else 3) + batched
