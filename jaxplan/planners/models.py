@@ -4,10 +4,10 @@ Every model maps a batch of observation maps ``(B, H, W, C)`` (channels last, as
 ``envs.navigation`` returns them) to a :class:`Plan`: action scores at every state, shape
 ``(B, A, H, W)`` in 2D or ``(B, A, O, H, W)`` embodied (``O = 8`` orientations, states
 ``(o, row, col)``), read out at the agent's pose and trained with a cross-entropy against the
-expert action. Hyper-parameters follow planners.md (the reference implementations) and the
-thesis, chapter "Towards real-world navigation with deep differentiable planners".
+expert action. Hyper-parameters follow the reference implementations
+(docs/reference.md#planners) and the thesis (chapter:calvin).
 
-Iteration count convention (planners.md, "Ambiguities"): ``iterations = K`` means K
+Iteration count convention (docs/reference.md#planners): ``iterations = K`` means K
 backups after the initial evaluation (Q_0 from the reward alone), i.e. K + 1 evaluations of
 Q, as in the CALVIN reference code, for all three planners.
 """
@@ -55,9 +55,9 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
 
     Kernels larger than 3x3 with one output channel (GPPN's 9x9 and 5x5 input maps)
     contract the channels first, then add shifted slices (``_shifted_sum``, which has its
-    own gradient): measured here (batch 32, hidden 16), GPPN's forward plus backward pass
-    took half the time or less than with ``lax.conv_general_dilated`` (9x9) or with shifted
-    slices times matrices (5x5). Other kernels are ``patch_conv2d``'s one matrix product.
+    own gradient): GPPN's forward plus backward pass is faster this way than with
+    ``lax.conv_general_dilated`` (9x9) or with shifted slices times matrices (5x5). Other
+    kernels are ``patch_conv2d``'s one matrix product.
     """
     kh, kw, C, F = kernel.shape
     if kh * kw > 9 and F == 1:
@@ -70,8 +70,8 @@ def conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
 def _shifted_sum(z: jax.Array, kh: int, kw: int) -> jax.Array:
     """y[b, r, c] = sum_{i, j} z[i kw + j, b, r + i - kh//2, c + j - kw//2] (zero outside the
     map), z (kh kw, B, H, W). Its transpose, the gradient below, is the stack of dy shifted the
-    other way. With XLA's own transpose (a pad per offset, then their sum) GPPN's whole
-    gradient took 16.4 s instead of 0.20 s here (batch 32, hidden 16, 9x9)."""
+    other way. XLA's own transpose (a pad per offset, then their sum) makes GPPN's whole
+    gradient far slower with 9x9 kernels."""
     _, _, H, W = z.shape
     ph, pw = kh // 2, kw // 2
     zp = jnp.pad(z, ((0, 0), (0, 0), (ph, ph), (pw, pw)))
@@ -103,10 +103,9 @@ def patch_conv2d(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """The 'SAME' (zero padded) cross-correlation of ``conv2d`` as one matrix product:
     y[b, r, c] = patches[b, r, c] @ kernel.reshape(kh kw C, F), with patches[b, r, c] the
     kh x kw window of x around (r, c) flattened in (i, j, channel) order. For the planners'
-    input layers (few input channels, 15x15 maps) XLA on CPU runs the forward plus backward
-    pass of this about 5 times faster than ``lax.conv_general_dilated`` (measured: CALVIN's
-    availability net, 3x3 conv 3 -> 64 then 1x1 conv 64 -> 10, batch 32: 4.1 ms against 20 ms),
-    whose weight gradient is slow at these sizes."""
+    input layers (few input channels, 15x15 maps, e.g. CALVIN's availability net: 3x3 conv
+    3 -> 64 then 1x1 conv 64 -> 10) XLA on CPU runs the forward plus backward pass of this
+    faster than ``lax.conv_general_dilated``, whose weight gradient is slow at these sizes."""
     kh, kw, C, F = kernel.shape
     _, H, W, _ = x.shape
     if kh * kw == 1:
@@ -180,15 +179,34 @@ def _initial_value(default: jax.Array, v0: Optional[jax.Array], warm: Optional[j
     return jnp.where(w, v0.astype(default.dtype), default)
 
 
-class CALVIN(nn.Module):
-    """CALVIN (thesis sec. "Collision Avoidance Long-term Value Iteration Network").
+class Planner(nn.Module):
+    """What every planner is called with: ``planner(maps, v0=None, warm=None,
+    iterations=None) -> Plan`` for maps (B, H, W, C); ``v0`` (the ``value`` of an earlier
+    plan) warm-starts the samples where ``warm`` (B,) is true (all if ``warm`` is None; a
+    planner without a value map ignores it); ``iterations`` overrides the ``iterations``
+    field. Each planner defines ``plan(maps, v0, warm, K)``."""
+
+    def __call__(
+        self,
+        maps: jax.Array,
+        v0: Optional[jax.Array] = None,
+        warm: Optional[jax.Array] = None,
+        iterations: Optional[int] = None,
+    ) -> Plan:
+        return self.plan(maps, v0, warm, self.iterations if iterations is None else iterations)
+
+
+class CALVIN(Planner):
+    """CALVIN (thesis, sec:calvin/method).
 
     Availability: Conv3x3(C -> hidden) -> ReLU -> Conv1x1(hidden -> (A + 1) * O'), O' = 1 in
     2D, 8 embodied; A(s, a) = sigmoid(logit_a(s) - logit_threshold(s)).
     Motion: P = softmax(10 W) over the kh x kw offsets (2D, W of shape (A, kh, kw)) or jointly
     over (o', offset) for each (a, o) (embodied, W of shape (A, O, O, kh, kw)).
-    Reward (eq. reward_function): R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
-    Backup (eq. proposed_update): Q = R + gamma * A * N, N = P (*) V (zero padding), N_done = 0,
+    Reward (thesis, eq:calvin/method/reward_function):
+    R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
+    Backup (thesis, eq:calvin/method/proposed_update):
+    Q = R + gamma * A * N, N = P (*) V (zero padding), N_done = 0,
     V = max_a Q, computed by the shared kernel ``jaxplan.kernels.grid_value_iteration_batched``
     (its batch-last entry point; Q_0 = R, V_0 = max_a R or a warm start, then K backups).
     """
@@ -220,13 +238,7 @@ class CALVIN(nn.Module):
         return logits, P
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         A, O = self.num_actions, self.num_orientations
         B, H, W, _ = maps.shape
         h = nn.relu(Conv(self.hidden, (3, 3), name="availability_hidden")(maps))
@@ -247,15 +259,14 @@ class CALVIN(nn.Module):
         batch_first = lambda x: jnp.moveaxis(x, -1, 0)
         batch_last = lambda x: jnp.moveaxis(x, 0, -1)
         V_init = _initial_value(batch_first(R.max(axis=0)), v0, warm)
-        K = self.iterations if iterations is None else iterations
         V, Q = grid_value_iteration_batched(P, available, R, self.gamma, iterations=K,
                                             terminal_action=self.terminal_action, v0=batch_last(V_init))
         return Plan(scores=batch_first(Q), value=batch_first(V), reward=batch_first(R.max(axis=0)),
                     availability_logits=batch_first(avail_logits), motion_logits=motion_logits)
 
 
-class VIN(nn.Module):
-    """Value Iteration Network (Tamar et al. 2016; thesis eq. calvin/background/vin).
+class VIN(Planner):
+    """Value Iteration Network (Tamar et al. 2016; thesis, eq:calvin/background/vin).
 
     Reward: Conv3x3(C -> hidden) -> Conv1x1(hidden -> 1) (no ReLU, as in the CALVIN
     repository's VIN). Q = conv_r(R) + gamma * conv_v(V) with Conv3x3 filters to l_q = 40
@@ -282,13 +293,7 @@ class VIN(nn.Module):
     gamma: float = 0.99
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         A, O, L = self.num_actions, self.num_orientations, self.q_channels
         B, H, W, _ = maps.shape
         h = Conv(self.hidden, (3, 3), torch_init=True, name="reward_hidden")(maps)
@@ -301,7 +306,6 @@ class VIN(nn.Module):
         to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
         q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r) + b_r[:, None, None, None])
         default = q_reward.max(axis=1)  # (O, H, W, B): V_0 = max_l conv_r(R)
-        K = self.iterations if iterations is None else iterations
         if K > 0:  # every backup adds gamma * conv_v(V) with its bias: R_l = conv_r(R)_l + gamma b_v[l]
             q_reward = q_reward + self.gamma * to_q(b_v[:, None, None, None])
         if v0 is not None:
@@ -331,8 +335,8 @@ class VIN(nn.Module):
         return Plan(scores=scores, value=value, reward=reward_map)
 
 
-class GPPN(nn.Module):
-    """Gated Path Planning Network (Lee et al. 2018), planners.md "GPPN".
+class GPPN(Planner):
+    """Gated Path Planning Network (Lee et al. 2018; docs/reference.md#planners).
 
     h = Conv3x3(C -> hidden); h_0, c_0 = two separate Conv3x3(hidden -> hidden) of h. Then
     K - 1 steps of x = ConvFxF(h -> 1), (h, c) = LSTMCell(x, (h, c)) with one LSTM cell of
@@ -347,13 +351,7 @@ class GPPN(nn.Module):
     kernel_size: int = 9
 
     @nn.compact
-    def __call__(
-        self,
-        maps: jax.Array,
-        v0: Optional[jax.Array] = None,
-        warm: Optional[jax.Array] = None,
-        iterations: Optional[int] = None,
-    ) -> Plan:
+    def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
         del v0, warm
         A, O, D, F = self.num_actions, self.num_orientations, self.hidden, self.kernel_size
         B, H, W, _ = maps.shape
@@ -377,7 +375,6 @@ class GPPN(nn.Module):
             h = jax.nn.sigmoid(o) * jnp.tanh(c)
             return (h, c), None
 
-        K = self.iterations if iterations is None else iterations
         (h, c), _ = jax.lax.scan(lstm_step, (h, c), None, length=max(K - 1, 0))
         scores = Conv(A * O, (1, 1), name="policy")(h.reshape(B, H, W, D))
         scores = scores.reshape(B, H, W, A, O).transpose(0, 3, 4, 1, 2)  # (B, A, O, H, W)
@@ -398,7 +395,7 @@ def make_model(
     vin_q_channels: int = 40,
     gppn_kernel: int = 9,
     gamma: float = 0.99,
-) -> nn.Module:
+) -> Planner:
     """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4)."""
     A = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
     O = grid.NUM_ORIENTATIONS if embodied else 1
