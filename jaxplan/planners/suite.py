@@ -73,7 +73,7 @@ VARIANTS = tuple(LOSS_VARIANTS)
 
 CHECKPOINT_VERSION = 2  # 2: VIN with the reference (PyTorch) initialisers and its q biases
 DATA_OPTIONS = {"train_mazes": 4000, "val_mazes": 1000, "test_mazes": 1000, "curve_mazes": 0, "data_seed": 0,
-                "maze_cells": 7, "min_moves": 15}
+                "maze_cells": datasets.MAZE_CELLS, "min_moves": datasets.MIN_EXPERT_MOVES}
 CONFIG_OPTIONS = ("epochs", "batch_size", "hidden", "iterations", "learning_rate", "lr_schedule", "rollout_batch",
                   "max_steps", "gppn_kernel", "vin_q_channels", "visibility")
 _INT_OPTIONS = {"epochs", "batch_size", "hidden", "iterations", "rollout_batch", "max_steps", "gppn_kernel",
