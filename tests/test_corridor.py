@@ -1,4 +1,4 @@
-"""Corridor(L): rewards, episode length, colours, memory policy, render (options.md)."""
+"""Corridor(L): rewards, episode length, colours, memory policy, render (thesis, sec:ppoem/experiments/corridor)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ BLUE, RED, WHITE, YELLOW, GREY = (COLOURS.index(c) for c in ("blue", "red", "whi
 
 
 def reference_episode(length: int, goal_up: bool, actions: list[int]) -> list[tuple[int, float, bool]]:
-    """The corridor written out step by step in plain Python, from options.md.
+    """The corridor written out step by step in plain Python, from the thesis (sec:ppoem/experiments/corridor).
 
     Returns (colour shown after the step, reward, terminated) per action.
     """

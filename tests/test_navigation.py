@@ -359,7 +359,7 @@ def test_turning_in_place_eight_times_is_a_loop() -> None:
 
 
 def reference_check_repeat(path: list, offset: int = 5) -> bool:
-    """The CALVIN reference's repeat test (planners.md), on a Python list of poses: the
+    """The CALVIN reference's repeat test (docs/reference.md#planners), on a Python list of poses: the
     current pose at distance r >= offset (the nearest such), and the last r poses equal to
     the r before them."""
     rev = list(reversed(path))

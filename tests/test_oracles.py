@@ -19,7 +19,7 @@ from envs.maze import (
     wilson_maze,
 )
 
-# planners.md, written out again here: (drow, dcol) of actions 0..7; 8 = done.
+# docs/reference.md#planners, written out again here: (drow, dcol) of actions 0..7; 8 = done.
 DIRECTIONS = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)]
 FORWARD, BACKWARD, TURN_RIGHT, TURN_LEFT, DONE_EMB = range(5)
 
