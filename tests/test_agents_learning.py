@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 
 from jaxplan.agents import make_train, setting_config
 
+# The smoke presets of soap-corridor (SOAP solves L = 3, PPO does not) and soap-classic (PPO on
+# CartPole) check the same claims at smaller budgets in ``make test``; these are the stronger forms.
+pytestmark = pytest.mark.slow
 
 
 def _train(algorithm: str, setting: str, seeds: int, **overrides):

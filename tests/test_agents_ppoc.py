@@ -113,6 +113,7 @@ def test_switch_mixed_gae_equals_the_recursion_by_hand():
         np.testing.assert_allclose(never[:, i], plain, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_authors_variant_is_ppoc_only_and_trains_reproducibly():
     assert isinstance(get_algorithm("ppoc", "authors"), PPOCAuthors)
     assert type(get_algorithm("ppoc")).__name__ == "PPOC"

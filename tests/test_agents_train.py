@@ -31,6 +31,7 @@ def test_same_seed_same_numbers_and_seeds_differ():
     assert a["curve_steps"][0, -1] == 640 and a["curve_return"].shape == (3, 10)
 
 
+@pytest.mark.slow
 def test_a_seeds_run_does_not_depend_on_how_many_seeds_run_beside_it():
     """XLA compiles vmap(train) differently for 1 and 8 seeds and PPO amplifies the rounding
     (seed 4 of this run diverges by update 35 when widths differ); in batches of a fixed
@@ -85,7 +86,7 @@ class _PointTarget(Environment):
 registry.register("PointTarget-test", _PointTarget, overwrite=True)
 
 
-@pytest.mark.parametrize("algorithm", ["ppo", "soap"])
+@pytest.mark.parametrize("algorithm", ["ppo", pytest.param("soap", marks=pytest.mark.slow)])
 def test_gaussian_actions_learn_a_continuous_bandit(algorithm):
     config = TrainConfig(algorithm=algorithm, env="PointTarget-test", total_steps=6400, n_steps=64,
                          batch_size=64, n_epochs=10, gae_lambda=1.0, learning_rate=1e-3, eval_envs=64)
@@ -116,6 +117,7 @@ class _ScaledPointTarget(_PointTarget):
 registry.register("ScaledPointTarget-test", _ScaledPointTarget, overwrite=True)
 
 
+@pytest.mark.slow
 def test_observation_normalisation_in_training_and_frozen_in_evaluation():
     """With normalize_obs the running statistics are part of the training state, pooled over
     the run's envs; the greedy evaluation reuses them frozen, so it scores as training does

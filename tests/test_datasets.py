@@ -69,6 +69,7 @@ def test_sample_tasks_is_deterministic(tasks_2d):
     assert not np.array_equal(other.walls, tasks_2d.walls)
 
 
+@pytest.mark.slow
 def test_new_style_and_legacy_keys_give_the_same_tasks():
     a = datasets.sample_tasks(jax.random.key(3), 4, **SMALL)
     b = datasets.sample_tasks(jax.random.PRNGKey(3), 4, **SMALL)
@@ -146,6 +147,7 @@ def test_make_dataset_is_deterministic_and_batch_size_free(small_dataset):
         np.testing.assert_array_equal(getattr(prefix, name), getattr(small_dataset, name)[:4])
 
 
+@pytest.mark.slow
 def test_work_pool_schedule_does_not_change_the_tasks(small_dataset):
     """All 10 tasks in one pool with chunks of 2 (many rounds per stage) give the tasks that
     batches of 4 with chunks of 32 (one round per stage) gave."""

@@ -244,7 +244,8 @@ def jnp_max(Q):
     return Q.max(axis=0)
 
 
-@pytest.mark.parametrize("O,k,A,vmaxes", [(None, 3, 5, (first_max, jnp_max)), (None, 5, 3, (first_max,)), (2, 3, 3, (first_max,))])
+@pytest.mark.parametrize("O,k,A,vmaxes", [(None, 3, 5, (first_max, jnp_max)), pytest.param(None, 5, 3, (first_max,), marks=pytest.mark.slow),
+                                            (2, 3, 3, (first_max,))])
 def test_custom_gradients_equal_autodiff_of_reference(O, k, A, vmaxes):
     motion, available, reward = problem(6, A=A, H=5, W=6, O=O, k=k)
     weights = jnp.asarray(np.random.default_rng(1).normal(size=reward.shape), jnp.float32)
@@ -302,7 +303,7 @@ def test_ties_take_the_first_maximising_action():
     np.testing.assert_allclose(np.asarray(g_kernel[2][2]), np.asarray(weights[2]), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("O,K", [(None, 2), (None, 9), (2, 6)])
+@pytest.mark.parametrize("O,K", [(None, 2), pytest.param(None, 9, marks=pytest.mark.slow), pytest.param(2, 6, marks=pytest.mark.slow)])
 def test_memory_strategies_give_identical_numbers(O, K):
     """K - 1 = 8 backups in segments of 3 (2 full + remainder 2), 5 (2 + 1), 1 (1 + 0)."""
     motion, available, reward = problem(9, A=4, H=5, W=6, O=O)
@@ -398,13 +399,13 @@ def test_gpu_lowering_keeps_the_xla_reverse_pass():
 @pytest.mark.parametrize(
     "B,A,k,batched_motion,terminal",
     [
-        (1, 9, 3, False, 8),  # one lane: a partial lane block
-        (21, 9, 3, False, 8),  # full lane blocks (16 or 8 lanes) and a partial one
-        (40, 9, 5, False, 8),  # 5x5 kernels
-        (21, 9, 3, True, 8),  # a kernel per sample (vmap over the motion)
-        (13, 9, 3, False, 3),  # a terminal action that is not the last one
-        (17, 17, 3, False, None),  # more actions than one permute table holds, no terminal
-        (9, 40, 3, False, None),  # VIN's 40 q channels as actions (models.VIN): 5 permute tables with AVX2, action count not a compile-time constant
+        pytest.param(1, 9, 3, False, 8, marks=pytest.mark.slow),  # one lane: a partial lane block
+        pytest.param(21, 9, 3, False, 8, marks=pytest.mark.slow),  # full lane blocks (16 or 8 lanes) and a partial one
+        pytest.param(40, 9, 5, False, 8, marks=pytest.mark.slow),  # 5x5 kernels
+        pytest.param(21, 9, 3, True, 8, marks=pytest.mark.slow),  # a kernel per sample (vmap over the motion)
+        (13, 9, 3, False, 3),  # a terminal action that is not the last one; full lane blocks and a partial one
+        pytest.param(17, 17, 3, False, None, marks=pytest.mark.slow),  # more actions than one permute table holds, no terminal
+        pytest.param(9, 40, 3, False, None, marks=pytest.mark.slow),  # VIN's 40 q channels as actions (models.VIN): 5 permute tables with AVX2, action count not a compile-time constant
     ],
 )
 def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion, terminal):

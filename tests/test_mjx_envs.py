@@ -179,6 +179,7 @@ def test_reacher_reset_distribution() -> None:
 # ----------------------------------------------------------------------------- one env, jit + vmap
 
 
+@pytest.mark.slow  # soap-mujoco's smoke preset trains on Reacher under jit and vmap in make test
 def test_reacher_under_jit_and_vmap_with_auto_reset() -> None:
     """Reset, step and auto-reset vmapped over keys in one compiled program; truncation
     after ``max_steps``; a reset's observation is Gymnasium's for the same (qpos, qvel)."""

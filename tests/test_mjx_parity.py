@@ -157,7 +157,11 @@ def _mjx_state(unwrapped, time: int) -> MjxState:
     return MjxState(mjx.put_data(unwrapped.model, unwrapped.data, impl="jax"), jnp.asarray(time, jnp.int32))
 
 
-@pytest.mark.parametrize("task", sorted(CASES))
+# ``make test`` checks one task (the cheapest to compile); ``make test-all`` every task.
+QUICK_TASK = "HalfCheetah"
+
+
+@pytest.mark.parametrize("task", [t if t == QUICK_TASK else pytest.param(t, marks=pytest.mark.slow) for t in sorted(CASES)])
 def test_parity_with_gymnasium(task: str) -> None:
     env, _ = make_task(task, max_steps=LIMIT)
     step = None

@@ -444,7 +444,7 @@ def _sticky_legal_action(env: NavigationEnv, params, state, previous: jax.Array,
     return jnp.where(back_legal & (jax.random.uniform(k_stick) < 0.75), back, pick).astype(jnp.int32)
 
 
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", [m if m == PARTIALLY_OBSERVABLE else pytest.param(m, marks=pytest.mark.slow) for m in MODES])
 def test_auto_reset_keeping_the_repeat_buffers_gives_the_fresh_resets_episodes(mode: str) -> None:
     """``AutoReset`` resets through ``reset_reusing`` (the finished episode's "repeat"
     buffers stay); its lazy form resets through ``reset`` (fresh buffers). Long vmapped

@@ -162,7 +162,8 @@ def test_calvin_scores_match_the_thesis_equations(embodied):
 # ----------------------------------------------------------------------------- gradients
 
 
-@pytest.mark.parametrize("algorithm, embodied", [("calvin", False), ("calvin", True), ("vin", True), ("gppn", False)])
+@pytest.mark.parametrize("algorithm, embodied", [("calvin", False), ("calvin", True), pytest.param("vin", True, marks=pytest.mark.slow),
+                                                 ("gppn", False)])
 def test_gradients_flow_through_the_planning_loop(algorithm, embodied):
     """Finite, non-zero gradients of L_Q alone reach the parameters that act only inside
     the iterations (motion kernel, VIN's value filter, GPPN's recurrent weights)."""
@@ -399,7 +400,7 @@ def test_calvin_with_true_model_reaches_the_target_from_every_start():
     assert float(spl.min()) > 0.99
 
 
-@pytest.mark.parametrize("mode", ["partially-observable", "embodied"])
+@pytest.mark.parametrize("mode", ["partially-observable", pytest.param("embodied", marks=pytest.mark.slow)])
 def test_rollout_pool_ends_every_episode_as_separate_rollouts_do(mode):
     """An untrained planner fails in assorted ways (illegal moves, loops, time limits); the
     pooled rollouts reproduce every episode of the one-level-per-episode rollouts."""
@@ -539,7 +540,7 @@ def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("embodied,q_channels,iterations", [(False, 40, 12), (True, 4, 6), (False, 9, 0)])
+@pytest.mark.parametrize("embodied,q_channels,iterations", [pytest.param(False, 40, 12, marks=pytest.mark.slow), (True, 4, 6), (False, 9, 0)])
 def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, iterations):
     """VIN runs its backup through jaxplan.kernels (the l_q channels as actions); a plain
     VIN written here with lax convolutions and jnp.max (Tamar et al.'s form) gives the same
@@ -580,6 +581,7 @@ def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, 
         assert (np.abs(b).max() > 0) != unused
 
 
+@pytest.mark.slow
 def test_vin_starts_from_the_reference_initialisers_so_its_iteration_does_not_blow_up():
     """VIN's layers start as the CALVIN repository's PyTorch layers do: weights and biases
     U(+-1/sqrt(fan_in)), the reward's 1x1 and the policy layer without bias. The scale is

@@ -55,6 +55,7 @@ def random_policy_success(levels, episodes_per_level=4) -> float:
     return float(jnp.mean(jax.jit(jax.vmap(episode))(params, keys)))
 
 
+@pytest.mark.slow  # the calvin-2d smoke preset checks that CALVIN learns in make test
 def test_smoke_training_learns_fully_observable_mazes(small_data):
     train, val, test = small_data
     config = tr.PlannerConfig(algorithm="calvin", setting="fully-observable", iterations=20, hidden=32,
@@ -108,6 +109,7 @@ def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_
     assert suite.load_checkpoint(tmp_path / "missing.npz", state) is None
 
 
+@pytest.mark.slow
 def test_cosine_schedule_equals_optax_cosine_decay_over_all_updates(small_data):
     """``lr_schedule = "cosine"`` is optax's cosine decay over epochs x updates per epoch:
     two epochs of ``train_epoch`` equal a plain loop of optax.adam(cosine_decay_schedule)
@@ -198,6 +200,7 @@ def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
     assert (tmp_path / "out" / "training_curves.png").exists()
 
 
+@pytest.mark.slow
 def test_a_fresh_run_ignores_the_checkpoint_of_a_killed_one(tmp_path, tiny_suite_options):
     cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0,), tiny_suite_options)
     with pytest.raises(Killed):
@@ -208,6 +211,7 @@ def test_a_fresh_run_ignores_the_checkpoint_of_a_killed_one(tmp_path, tiny_suite
     assert [m.split(":")[0] for m in ctx.messages if m.startswith("epoch")] == ["epoch 1/2", "epoch 2/2"]
 
 
+@pytest.mark.slow
 def test_a_seeds_numbers_do_not_depend_on_how_many_seeds_run(tmp_path, tiny_suite_options):
     """With a fixed seed_batch, seed 2 trained beside seeds 0 and 1 (batches [0, 1], [2, 2])
     gives the same numbers as seed 2 alone ([2, 2])."""
