@@ -38,7 +38,10 @@ from envs import grid, maze
 
 FORMAT_VERSION = 1  # bump when the generation procedure or the file layout changes
 MAX_TARGET_DRAWS = 64
-DEFAULT_BATCH_SIZE = 1000  # mazes per compiled call of make_dataset
+# Mazes per compiled call of make_dataset. Every dataset pads its last call to this size, so
+# one compiled program serves every dataset size of a maze shape, within a process and,
+# through JAX's persistent compilation cache, across processes. Two work-pool rounds.
+DEFAULT_BATCH_SIZE = 64
 MAZE_CELLS = 7  # the thesis' 15x15 mazes: 7x7 cells and the walls between them
 MIN_EXPERT_MOVES = 15  # the thesis' minimum start-target distance, the maze's size
 VMAP_CHUNK = 32  # tasks vmapped together per work-pool round: small chunks keep the VI
@@ -288,7 +291,7 @@ def make_dataset(
     for begin in range(0, num_mazes, batch_size):
         count = min(batch_size, num_mazes - begin)
         take = np.arange(begin, begin + count)
-        if count < batch_size and num_mazes > batch_size:  # pad: one compiled shape
+        if count < batch_size:  # pad: one compiled shape
             take = np.concatenate([take, np.zeros(batch_size - count, int)])
         walls, start, target, dist = _sample_pool_jit(
             task_keys[take], height_cells, width_cells, min_moves, embodied

@@ -24,7 +24,7 @@ def test_memory_agents_solve_the_corridor_of_length_3(algorithm):
     assert np.all(out["greedy_return"] >= 0.9), out["greedy_return"]
 
 
-@pytest.mark.parametrize("algorithm", ["ppoc", "dac"])
+@pytest.mark.parametrize("algorithm", ["ppoc", pytest.param("dac", marks=pytest.mark.slow)])  # DAC: it learns, below
 def test_option_critic_agents_run_end_to_end(algorithm):
     out = _train(algorithm, seeds=2, total_steps=1280)
     for name, value in out.items():

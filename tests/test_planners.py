@@ -540,7 +540,8 @@ def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("embodied,q_channels,iterations", [pytest.param(False, 40, 12, marks=pytest.mark.slow), (True, 4, 6), (False, 9, 0)])
+@pytest.mark.parametrize("embodied,q_channels,iterations", [pytest.param(False, 40, 12, marks=pytest.mark.slow), (True, 4, 6),
+                                                             pytest.param(False, 9, 0, marks=pytest.mark.slow)])
 def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, iterations):
     """VIN runs its backup through jaxplan.kernels (the l_q channels as actions); a plain
     VIN written here with lax convolutions and jnp.max (Tamar et al.'s form) gives the same

@@ -174,6 +174,7 @@ def tiny_suite_options(small_data, monkeypatch):
                 rollout_batch=4)
 
 
+@pytest.mark.slow  # make test: checkpoints resume exactly (above) and sweeps resume (test_runner)
 def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
     options = tiny_suite_options
     cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0, 1), options)

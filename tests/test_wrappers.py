@@ -165,7 +165,7 @@ def _select_path(env: Environment) -> Environment:
     [
         ("Maze-v0", {}),
         ("MazePartial-v0", {}),
-        ("MazeEmbodied-v0", {}),
+        pytest.param("MazeEmbodied-v0", {}, marks=pytest.mark.slow),  # its view is the partial maze's, above
         ("Corridor-v0", {"length": 3}),
         ("CartPole-v1", {}),
     ],
