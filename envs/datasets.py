@@ -38,9 +38,10 @@ from envs import grid, maze
 
 FORMAT_VERSION = 1  # bump when the generation procedure or the file layout changes
 MAX_TARGET_DRAWS = 64
-# Mazes per compiled call of make_dataset. Every dataset pads its last call to this size, so
-# one compiled program serves every dataset size of a maze shape, within a process and,
-# through JAX's persistent compilation cache, across processes. Two work-pool rounds.
+# Tasks per compiled call of the task sampler (sample_tasks and make_dataset, outside traced
+# code). The last call pads to this size, so one compiled program serves every number of tasks
+# of a maze shape, within a process and, through JAX's persistent compilation cache, across
+# processes. Two work-pool rounds.
 DEFAULT_BATCH_SIZE = 64
 MAZE_CELLS = 7  # the thesis' 15x15 mazes: 7x7 cells and the walls between them
 MIN_EXPERT_MOVES = 15  # the thesis' minimum start-target distance, the maze's size
@@ -240,8 +241,25 @@ def sample_tasks(
     ``num``, the sizes, ``min_moves`` and ``embodied`` static) and ``jax.vmap`` over keys.
     """
     keys = _task_keys(key, num)
-    walls, start, target, _ = _sample_pool_jit(keys, height_cells, width_cells, min_moves, embodied)
+    if num == 0 or isinstance(keys, jax.core.Tracer):  # traced (or empty): one call of its own shape
+        walls, start, target, _ = _sample_pool_jit(keys, height_cells, width_cells, min_moves, embodied)
+        return Tasks(walls=walls, start=start, target=target)
+    parts = [jax.tree.map(lambda x: x[:count], _sample_pool_jit(keys[take], height_cells, width_cells, min_moves,
+                                                                embodied)[:3])
+             for take, count in _chunks(num, DEFAULT_BATCH_SIZE)]
+    walls, start, target = (jnp.concatenate(xs) for xs in zip(*parts))
     return Tasks(walls=walls, start=start, target=target)
+
+
+def _chunks(num: int, batch_size: int):
+    """(indices, count) per call of ``batch_size`` tasks over ``num``: the last call is padded
+    with task 0, so every call has one compiled shape; its first ``count`` results are real."""
+    for begin in range(0, num, batch_size):
+        count = min(batch_size, num - begin)
+        take = np.arange(begin, begin + count)
+        if count < batch_size:
+            take = np.concatenate([take, np.zeros(batch_size - count, int)])
+        yield take, count
 
 
 @partial(jax.jit, static_argnames=("embodied", "max_len"))
@@ -288,11 +306,7 @@ def make_dataset(
     keys = jax.vmap(jax.random.split)(_task_keys(jax.random.key(seed), num_mazes))
     task_keys, expert_keys = keys[:, 0], keys[:, 1]
     parts = []
-    for begin in range(0, num_mazes, batch_size):
-        count = min(batch_size, num_mazes - begin)
-        take = np.arange(begin, begin + count)
-        if count < batch_size:  # pad: one compiled shape
-            take = np.concatenate([take, np.zeros(batch_size - count, int)])
+    for take, count in _chunks(num_mazes, batch_size):
         walls, start, target, dist = _sample_pool_jit(
             task_keys[take], height_cells, width_cells, min_moves, embodied
         )
