@@ -81,7 +81,7 @@ def _tiny_config(**kw):
 
 def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_data, tmp_path):
     train, val, _ = small_data
-    config = _tiny_config(algorithm="vin", epochs=1).resolved()
+    config = _tiny_config(algorithm="vin", epochs=1, vin_q_channels=4).resolved()
     keys = jnp.stack([jax.random.key(5), jax.random.key(6)])
     init = jax.jit(jax.vmap(lambda k: tr.init_state(k, config, train.maps[0])))
     vepoch = jax.jit(jax.vmap(lambda s: tr.train_epoch(s, config, train, val)))
