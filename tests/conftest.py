@@ -15,6 +15,12 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(sys.prefix) / "jax-c
 sys.path.insert(0, str(TESTS))
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The CLI smoke runs are the longest tests: they go first, so that the test workers end
+    on short tests instead of one worker finishing a long run while the other waits."""
+    items.sort(key=lambda item: not item.nodeid.startswith("tests/test_smoke_benchmarks.py::"))
+
+
 def fixture_suite_text(module: str = "suite_fixture", seeds: int = 2, steps: int = 10) -> str:
     return f'''
 name = "fixture"

@@ -162,8 +162,9 @@ def test_calvin_scores_match_the_thesis_equations(embodied):
 # ----------------------------------------------------------------------------- gradients
 
 
-@pytest.mark.parametrize("algorithm, embodied", [("calvin", False), ("calvin", True), pytest.param("vin", True, marks=pytest.mark.slow),
-                                                 ("gppn", False)])
+# 2D CALVIN learns in three smoke presets of make test, which needs its gradients.
+@pytest.mark.parametrize("algorithm, embodied", [pytest.param("calvin", False, marks=pytest.mark.slow), ("calvin", True),
+                                                 pytest.param("vin", True, marks=pytest.mark.slow), ("gppn", False)])
 def test_gradients_flow_through_the_planning_loop(algorithm, embodied):
     """Finite, non-zero gradients of L_Q alone reach the parameters that act only inside
     the iterations (motion kernel, VIN's value filter, GPPN's recurrent weights)."""
@@ -490,7 +491,8 @@ def test_success_and_spl():
     np.testing.assert_allclose(success_and_spl(at_target, jnp.zeros(3))[1], [1.0, 1.0, 0.0])
 
 
-@pytest.mark.parametrize("kernel_size,channels_out", [(9, 1), (7, 1), (5, 3), (9, 2)])
+@pytest.mark.parametrize("kernel_size,channels_out", [(9, 1), pytest.param(7, 1, marks=pytest.mark.slow), (5, 3),
+                                                       pytest.param(9, 2, marks=pytest.mark.slow)])
 def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out):
     """The planners' conv2d (shifted slices; for large one-output kernels, channels first
     then a shifted sum with a hand-written transpose) equals lax.conv_general_dilated with
@@ -512,7 +514,8 @@ def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("kernel_size,channels_in,channels_out", [(3, 3, 16), (1, 16, 10), (3, 5, 1), (5, 2, 3)])
+@pytest.mark.parametrize("kernel_size,channels_in,channels_out", [(3, 3, 16), (1, 16, 10), pytest.param(3, 5, 1, marks=pytest.mark.slow),
+                                                                   pytest.param(5, 2, 3, marks=pytest.mark.slow)])
 def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_size, channels_in, channels_out):
     """models.Conv (one matrix product over patches) draws the same parameters as
     flax.linen.Conv with SAME padding from the same key, and computes the same outputs and
