@@ -29,8 +29,8 @@ install: $(STAMP) $(NATIVE)
 bench: $(STAMP) $(NATIVE)
 	$(BIN)/jaxplan bench $(SUITES) $(if $(PRESET),--preset $(PRESET))
 
-# The quick tier (CI's; at most ten minutes on a 2-core machine): every module's tests and
-# every suite's smoke preset, without the tests marked `slow`.
+# The quick tier (what CI runs): every module's tests and every suite's smoke preset,
+# without the tests marked `slow`.
 test: $(STAMP) $(NATIVE)
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q -m "not slow"
 
