@@ -82,6 +82,8 @@ import jax.numpy as jnp
 
 from benchmarks.env_speed import make_rollout
 from envs import grid
+from envs.bits import ROW_BITS, word_bit
+from envs.loop_rule import LOOP_RULES
 from envs.navigation import draw_index, repeat_step
 from envs.registry import make
 from envs.visibility import window_visibility_rows
@@ -90,7 +92,6 @@ from jaxplan.runner.provenance import provenance
 from jaxplan.runner.results import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
-LOOP_RULES = ("repeat", "revisit")  # --loop-rule choices (module docstring)
 
 # piece -> description (table order)
 PIECES: dict[str, str] = {
@@ -227,8 +228,7 @@ def build_pieces(batch: int, steps: int, loop_rule: str = "repeat") -> dict[str,
         pose, _ = _rand_pos(key, H, W)
         pose_bits = env_po._pose_bits(pose, H, W)
         index = env_po._pose_index(pose, H, W)
-        word = state.visited[index // 32]
-        revisit = (jnp.right_shift(word, (index % 32).astype(jnp.uint32)) & jnp.uint32(1)) != 0
+        revisit = word_bit(state.visited[index // ROW_BITS], index % ROW_BITS)
         visited = jnp.where(action == 0, jnp.zeros_like(state.visited), state.visited) | pose_bits
         return state.replace(visited=visited), revisit.astype(jnp.int32)
 
