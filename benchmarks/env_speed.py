@@ -15,12 +15,14 @@ never read the observation). The gap between the two is what building
 and reading the observation costs; a policy reads it, so ``steps_per_second`` is the figure
 to plan a training run by.
 
-MJX settings (``mjx-<task>``, envs/mjx with Gymnasium's v5 definitions) are measured the
-same way, and beside them, in the same configuration, Gymnasium's own C-MuJoCo version of
-the task (``gymnasium.make("<Task>-v5")``, one environment, float64) stepped in a plain
-Python loop of random actions, resetting at episode ends, for ``gym_steps`` steps:
-``gymnasium_steps_per_second`` and ``ratio_to_gymnasium`` (MJX / Gymnasium). Only MJX
-runs in the jitted program; Gymnasium's loop is timed after it on the same machine.
+MuJoCo settings (envs/mjx with Gymnasium's v5 definitions: ``mjx-<task>`` with MJX physics,
+``c-<task>`` with C MuJoCo called from the program) are measured the same way, and beside
+them, in the same configuration, Gymnasium's own C-MuJoCo version of the task
+(``gymnasium.make("<Task>-v5")``, one environment, float64) stepped in a plain Python loop
+of random actions, resetting at episode ends, for ``gym_steps`` steps:
+``gymnasium_steps_per_second`` and ``ratio_to_gymnasium`` (ours / Gymnasium). Only our
+environment runs in the jitted program; Gymnasium's loop is timed after it on the same
+machine.
 """
 
 from __future__ import annotations
@@ -44,7 +46,9 @@ ENVIRONMENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "cartpole": ("CartPole-v1", {}),
 }
 MJX_TASKS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Reacher", "Swimmer", "Walker2d")
-ENVIRONMENTS.update({f"mjx-{t.lower()}": (f"{t}-v5", {}) for t in MJX_TASKS})
+# The MuJoCo tasks under each physics backend (envs/mjx: "mjx-<task>" MJX, "c-<task>" C MuJoCo).
+MUJOCO_BACKENDS = ("mjx", "c")
+ENVIRONMENTS.update({f"{b}-{t.lower()}": (f"{t}-v5", {"backend": b}) for b in MUJOCO_BACKENDS for t in MJX_TASKS})
 SETTINGS = tuple(ENVIRONMENTS)
 BATCHES = (1, 16, 64, 128, 256, 1024, 4096, 16384)
 VARIANTS = tuple(f"batch-{b}" for b in BATCHES)
@@ -176,7 +180,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         }
         for i in range(n_seeds)
     ]
-    if cfg.setting.startswith("mjx-"):
+    if "backend" in kwargs:
         gym_steps = int(options.get("gym_steps", 2000))
         if gym_steps < 1:
             raise ConfigError(f"env-speed options: gym_steps must be >= 1, got {gym_steps}")
@@ -227,17 +231,19 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         ]
         lines += grid(lambda r: _si(r["metrics"]["steps_per_second_obs_dropped"])
                       if "steps_per_second_obs_dropped" in r["metrics"] else None)
-    mjx = [s for s in settings if s.startswith("mjx-")]
-    if mjx:
+    mujoco = [s for s in settings if any("gymnasium_steps_per_second" in cell[(s, b)]["metrics"]
+                                         for b in batches if (s, b) in cell)]
+    if mujoco:
         lines += [
             "",
-            "MJX against Gymnasium's C MuJoCo, same task, same machine, same run: MJX steps/s of",
-            "the whole batch / Gymnasium steps/s of one environment in a Python loop.",
+            "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
+            "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",
+            "of one environment in a Python loop.",
             "",
             "| task | Gymnasium steps/s | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
             "|---|---|" + "---|" * len(batches),
         ]
-        for s in mjx:
+        for s in mujoco:
             rows = [cell[(s, b)] for b in batches if (s, b) in cell]
             gym = rows[0]["metrics"]["gymnasium_steps_per_second"] if rows else float("nan")
             ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_gymnasium']:.2f}"

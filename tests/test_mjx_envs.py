@@ -22,7 +22,7 @@ from mujoco import mjx
 
 from envs.cartpole import CartPole
 from envs.mjx import TASKS, make_task
-from envs.mjx.base import FAST_COMPILE, MjxState, dt
+from envs.mjx.base import FAST_COMPILE, MjxState
 from envs.normalize import (
     INITIAL_COUNT,
     NormalizeObservation,
@@ -60,7 +60,7 @@ def test_defaults_spaces_and_limits_match_gymnasium(task: str) -> None:
         assert np.all(np.asarray(ours) == np.asarray(default)), (task, name, ours, default)
     assert env.xml_path.endswith(signature["xml_file"].default)
     assert params.max_steps == gym.spec.max_episode_steps
-    assert float(dt(params)) == pytest.approx(gym.unwrapped.dt)
+    assert float(env.dt(params)) == pytest.approx(gym.unwrapped.dt)
     assert env.observation_space(params).shape == gym.observation_space.shape
     action_space = env.action_space(params)
     np.testing.assert_array_equal(action_space.low, gym.action_space.low)
@@ -80,6 +80,10 @@ def test_make_task_keywords() -> None:
         make_task("Pusher")
     with pytest.raises(UserError, match="no body named"):
         make_task("Ant", main_body="tail")
+    with pytest.raises(UserError, match="allowed: mjx, c"):
+        make_task("Ant", backend="warp")
+    assert make_task("Reacher", backend="mjx")[1].model is not None
+    assert make_task("Reacher", backend="c")[1].model is None
 
 
 # Static flags change the observation's layout; each is compared with Gymnasium's
@@ -97,16 +101,20 @@ LAYOUTS = [
 ] + [(task, {}) for task in TASK_NAMES]
 
 
+@pytest.mark.parametrize("backend", ["mjx", "c"])
 @pytest.mark.parametrize("task, kwargs", LAYOUTS)
-def test_observation_layout_matches_gymnasium(task: str, kwargs: dict) -> None:
-    env, params = make_task(task, **kwargs)
+def test_observation_layout_matches_gymnasium(task: str, kwargs: dict, backend: str) -> None:
+    env, params = make_task(task, backend=backend, **kwargs)
     gym = gym_env(task, **kwargs)
     gym.reset(seed=3)
     rng = np.random.default_rng(3)
     for _ in range(4):  # a few C steps, so contact forces and velocities are non-zero
         gym.step(rng.uniform(gym.action_space.low, gym.action_space.high))
     unwrapped = gym.unwrapped
-    data = mjx.put_data(unwrapped.model, unwrapped.data, impl="jax")
+    if backend == "mjx":
+        data = mjx.put_data(unwrapped.model, unwrapped.data, impl="jax")
+    else:
+        data = env.c_physics.from_mjdata(unwrapped.data)
     obs = np.asarray(jax.jit(env.get_obs)(data, params))
     expected = unwrapped._get_obs()
     assert obs.shape == gym.observation_space.shape == (env.observation_size(params),)
@@ -179,12 +187,13 @@ def test_reacher_reset_distribution() -> None:
 # ----------------------------------------------------------------------------- one env, jit + vmap
 
 
-@pytest.mark.slow  # soap-mujoco's smoke preset trains on Reacher under jit and vmap in make test
-def test_reacher_under_jit_and_vmap_with_auto_reset() -> None:
+# The MJX program is the longer compile: make test-all.
+@pytest.mark.parametrize("backend", ["c", pytest.param("mjx", marks=pytest.mark.slow)])
+def test_reacher_under_jit_and_vmap_with_auto_reset(backend: str) -> None:
     """Reset, step and auto-reset vmapped over keys in one compiled program; truncation
     after ``max_steps``; a reset's observation is Gymnasium's for the same (qpos, qvel)."""
     max_steps, batch, steps = 4, 3, 9
-    env, params = make_task("Reacher", max_steps=max_steps)
+    env, params = make_task("Reacher", max_steps=max_steps, backend=backend)
     auto = AutoReset(env)
     space = env.action_space(params)
 
@@ -386,10 +395,10 @@ def test_model_first_built_inside_a_trace_holds_no_tracers() -> None:
     device_model.cache_clear()
 
     def program(x):
-        _, params = make_task("Reacher")
+        _, params = make_task("Reacher", backend="mjx")
         return x + params.model.opt.timestep + jnp.sum(params.model.body_mass)
 
     first = jax.jit(program)(1.0)
-    _, params = make_task("Reacher")
+    _, params = make_task("Reacher", backend="mjx")
     assert not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params.model))
     assert float(jax.jit(lambda x: program(x) * 2.0)(1.0)) == pytest.approx(2.0 * float(first))

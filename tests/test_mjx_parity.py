@@ -1,5 +1,12 @@
-"""Parity of envs.mjx (MJX, float32) with Gymnasium's v5 MuJoCo tasks (C MuJoCo, float64).
+"""Parity of envs.mjx with Gymnasium's v5 MuJoCo tasks (C MuJoCo, float64), both backends.
 
+The C backend (envs/mjx/c_physics.py) is Gymnasium's engine on Gymnasium's numbers: from
+the same state and actions its integration state stays bit for bit Gymnasium's, and the
+observations, rewards and info entries (computed in float32 from float32 fields) agree to
+float32 rounding (``test_c_backend_is_gymnasium_bit_for_bit``). So the MJX tolerances
+below are also those between the two backends.
+
+The MJX backend (float32):
 For every task, ``gymnasium.make("<Task>-v5", max_episode_steps=LIMIT, **kwargs)`` and
 ``make_task("<Task>", max_steps=LIMIT, **kwargs)`` start from the same state (Gymnasium's
 seeded reset, perturbed so the tasks with healthy ranges leave them during the run) and
@@ -163,10 +170,10 @@ QUICK_TASK = "HalfCheetah"
 
 @pytest.mark.parametrize("task", [t if t == QUICK_TASK else pytest.param(t, marks=pytest.mark.slow) for t in sorted(CASES)])
 def test_parity_with_gymnasium(task: str) -> None:
-    env, _ = make_task(task, max_steps=LIMIT)
+    env, _ = make_task(task, max_steps=LIMIT, backend="mjx")
     step = None
     for case in CASES[task]:
-        _, params = make_task(task, max_steps=LIMIT, **case.kwargs)
+        _, params = make_task(task, max_steps=LIMIT, backend="mjx", **case.kwargs)
         gym, unwrapped = _start(task, case)
         if step is None:  # compiled once per task; the cases only change pytree leaves
             step = jax.jit(env.step).lower(
@@ -205,3 +212,43 @@ def test_parity_with_gymnasium(task: str) -> None:
         assert (terminations > 0) == case.expect_termination, (task, case.name, terminations)
         if REPORT:
             print(f"\n{task}/{case.name}: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+
+
+C_QUICK_TASK = "Humanoid"  # the MJCF's PGS solver, contacts, cfrc_ext and tendons
+
+
+@pytest.mark.parametrize("task", [t if t == C_QUICK_TASK else pytest.param(t, marks=pytest.mark.slow) for t in sorted(CASES)])
+def test_c_backend_is_gymnasium_bit_for_bit(task: str) -> None:
+    """Free-running from Gymnasium's start state of every case: after every step the C
+    backend's integration state equals Gymnasium's ``mj_getState`` exactly; observation,
+    reward and info agree to float32 rounding; termination and truncation exactly."""
+    import mujoco
+
+    from envs.mjx.c_physics import STATE_SPEC
+
+    env, _ = make_task(task, max_steps=LIMIT, backend="c")
+    step = jax.jit(env.step)
+    for case in CASES[task]:
+        _, params = make_task(task, max_steps=LIMIT, backend="c", **case.kwargs)
+        gym, unwrapped = _start(task, case)
+        state = MjxState(env.c_physics.from_mjdata(unwrapped.data), jnp.zeros((), jnp.int32))
+        obs0 = np.asarray(jax.jit(env.get_obs)(state.data, params))
+        assert _close(obs0, unwrapped._get_obs(), (1e-6, 1e-6)) <= 0
+        gym_state = np.empty(mujoco.mj_stateSize(unwrapped.model, STATE_SPEC))
+        rng = np.random.default_rng(case.seed)
+        terminations = 0
+        for t in range(STEPS):
+            action = rng.uniform(gym.action_space.low, gym.action_space.high).astype(np.float32)
+            gym_obs, gym_reward, gym_terminated, gym_truncated, gym_info = gym.step(action)
+            obs, state, reward, terminated, truncated, info = step(jax.random.key(0), state, action, params)
+            where = f"{task}/{case.name} step {t}"
+            mujoco.mj_getState(unwrapped.model, unwrapped.data, gym_state, STATE_SPEC)
+            np.testing.assert_array_equal(np.asarray(state.data.state).view(np.float64), gym_state, err_msg=where)
+            assert bool(terminated) == gym_terminated and bool(truncated) == gym_truncated, where
+            assert set(info) == set(gym_info), where
+            assert _close(obs, gym_obs, (1e-5, 1e-5)) <= 0, (where, "obs")
+            assert _close(reward, gym_reward, (1e-5, 1e-5)) <= 0, (where, "reward", float(reward), gym_reward)
+            for key, value in gym_info.items():
+                assert _close(info[key], value, (1e-5, 1e-5)) <= 0, (where, key, np.asarray(info[key]), value)
+            terminations += gym_terminated
+        assert (terminations > 0) == case.expect_termination, (task, case.name, terminations)

@@ -47,7 +47,9 @@ from flax import struct
 from mujoco import mjx
 
 from envs.core import EnvParams, Environment
+from envs.mjx.c_physics import CPhysics
 from envs.spaces import Box
+from jaxplan.errors import UserError
 
 
 # XLA options that cut the CPU compile time of an MJX step at the price of slower
@@ -115,15 +117,10 @@ class MjxParams(EnvParams):
 
 @struct.dataclass
 class MjxState:
-    """The full MJX data of one environment and the number of steps taken this episode."""
+    """The physics data of one environment and the number of steps taken this episode."""
 
-    data: Any  # mjx.Data
+    data: Any  # mjx.Data (backend "mjx") or envs.mjx.c_physics.CData (backend "c")
     time: jax.Array  # int32
-
-
-def dt(params: MjxParams) -> jax.Array:
-    """Seconds per environment step: ``model.opt.timestep * frame_skip``."""
-    return params.model.opt.timestep * params.frame_skip
 
 
 def physics_step(params: MjxParams, data: Any, action: jax.Array, post_constraint: bool) -> Any:
@@ -154,8 +151,8 @@ def init_data(params: MjxParams, qpos: jax.Array, qvel: jax.Array) -> Any:
 
 def impl_field(data: Any, name: str) -> jax.Array:
     """A field MJX keeps in its implementation-specific part (``cinert``, ``cfrc_ext``,
-    ``ten_velocity``) of ``mjx.Data``."""
-    return getattr(data._impl, name)
+    ``ten_velocity``) of ``mjx.Data``; the C backend's ``CData`` has it at the top level."""
+    return getattr(getattr(data, "_impl", data), name)
 
 
 def uniform_noise(key: jax.Array, shape: tuple[int, ...], scale: Any) -> jax.Array:
@@ -166,6 +163,23 @@ def uniform_noise(key: jax.Array, shape: tuple[int, ...], scale: Any) -> jax.Arr
 def normal_noise(key: jax.Array, shape: tuple[int, ...], scale: Any) -> jax.Array:
     """``scale * np_random.standard_normal(shape)`` as float32."""
     return scale * jax.random.normal(key, shape, jnp.float32)
+
+
+BACKENDS: tuple[str, ...] = ("mjx", "c")
+
+
+def default_backend() -> str:
+    """MJX on accelerators, C MuJoCo on a CPU (where it is the faster engine by far)."""
+    return "c" if jax.default_backend() == "cpu" else "mjx"
+
+
+def check_backend(backend: str | None) -> str:
+    """``backend`` or the default one; a name outside ``BACKENDS`` raises ``UserError``."""
+    if backend is None:
+        return default_backend()
+    if backend not in BACKENDS:
+        raise UserError(f"unknown MuJoCo backend {backend!r}; allowed: {', '.join(BACKENDS)}")
+    return backend
 
 
 class MjxEnv(Environment[MjxState, MjxParams]):
@@ -184,19 +198,37 @@ class MjxEnv(Environment[MjxState, MjxParams]):
     post_constraint: bool = False
     solver: int | None = None
 
-    def __init__(self, xml_file: str | None = None) -> None:
+    def __init__(self, xml_file: str | None = None, backend: str | None = None) -> None:
+        self.backend = check_backend(backend)
         self.xml_path = resolve_xml(xml_file or self.default_xml)
-        self.mj_model = load_model(self.xml_path, self.solver)
+        # The C backend runs the MJCF as written; MJX needs a solver it implements.
+        self.mj_model = load_model(self.xml_path, self.solver if self.backend == "mjx" else None)
         self.nq, self.nv, self.nu = self.mj_model.nq, self.mj_model.nv, self.mj_model.nu
         self.init_qpos = np.array(self.mj_model.qpos0, np.float32)
+        self.c_physics = CPhysics(self.mj_model, self.post_constraint) if self.backend == "c" else None
 
     @property
     def default_params(self) -> MjxParams:
+        """MJX: the device model is in the params (a pytree a sweep can vmap); C: no model
+        (``params.model`` is None), the physics is the C model this environment holds."""
         return self.params_class(
-            model=device_model(self.xml_path, self.solver),
+            model=device_model(self.xml_path, self.solver) if self.backend == "mjx" else None,
             frame_skip=self.default_frame_skip,
             max_steps=self.default_max_steps,
         )
+
+    def model_constant(self, params: Any, name: str) -> Any:
+        """A model array the tasks read (``body_mass``): from the params' device model under
+        MJX, from the C model otherwise."""
+        if self.backend == "mjx":
+            return getattr(params.model, name)
+        return jnp.asarray(getattr(self.mj_model, name), jnp.float32)
+
+    def dt(self, params: Any) -> Any:
+        """Seconds per environment step: ``model.opt.timestep * frame_skip``."""
+        if self.backend == "mjx":
+            return params.model.opt.timestep * params.frame_skip
+        return float(self.mj_model.opt.timestep) * params.frame_skip
 
     # ------------------------------------------------------------------ task hooks
     def reset_qpos_qvel(self, key: jax.Array, params: Any) -> tuple[jax.Array, jax.Array]:
@@ -214,7 +246,10 @@ class MjxEnv(Environment[MjxState, MjxParams]):
     # ------------------------------------------------------------------ API
     def init_state(self, qpos: jax.Array, qvel: jax.Array, params: Any) -> tuple[jax.Array, MjxState]:
         """(obs, state) of an episode started at ``(qpos, qvel)`` (Gymnasium's ``set_state``)."""
-        data = init_data(params, qpos, qvel)
+        if self.backend == "c":
+            data = self.c_physics.init(qpos, qvel)
+        else:
+            data = init_data(params, qpos, qvel)
         return self.get_obs(data, params), MjxState(data, jnp.zeros((), jnp.int32))
 
     def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, MjxState]:
@@ -225,7 +260,10 @@ class MjxEnv(Environment[MjxState, MjxParams]):
         self, key: jax.Array, state: MjxState, action: jax.Array, params: Any
     ) -> tuple[jax.Array, MjxState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
         del key  # deterministic dynamics
-        data = physics_step(params, state.data, action, self.post_constraint)
+        if self.backend == "c":
+            data = self.c_physics.step(state.data, action, params.frame_skip)
+        else:
+            data = physics_step(params, state.data, action, self.post_constraint)
         reward, terminated, info = self.reward_and_done(state.data, data, action, params)
         time = state.time + 1
         truncated = time >= params.max_steps
@@ -268,4 +306,4 @@ class MjxEnv(Environment[MjxState, MjxParams]):
             renderer.close()
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(xml_file={os.path.basename(self.xml_path)!r})"
+        return f"{type(self).__name__}(xml_file={os.path.basename(self.xml_path)!r}, backend={self.backend!r})"

@@ -49,7 +49,6 @@ from flax import struct
 from envs.mjx.base import (
     MjxEnv,
     MjxParams,
-    dt,
     impl_field,
     normal_noise,
     uniform_noise,
@@ -160,7 +159,7 @@ class Ant(MjxEnv):
     def reward_and_done(self, data_before, data, action, params: AntParams):
         xy_before = data_before.xpos[params.main_body, :2]
         xy_after = data.xpos[params.main_body, :2]
-        x_velocity, y_velocity = (xy_after - xy_before) / dt(params)
+        x_velocity, y_velocity = (xy_after - xy_before) / self.dt(params)
         healthy = self.is_healthy(data, params)
         forward_reward = params.forward_reward_weight * x_velocity
         healthy_reward = healthy * params.healthy_reward
@@ -214,7 +213,7 @@ class HalfCheetah(MjxEnv):
         return self.nq + self.nv - params.exclude_current_positions_from_observation
 
     def reward_and_done(self, data_before, data, action, params: HalfCheetahParams):
-        x_velocity = (data.qpos[0] - data_before.qpos[0]) / dt(params)
+        x_velocity = (data.qpos[0] - data_before.qpos[0]) / self.dt(params)
         forward_reward = params.forward_reward_weight * x_velocity
         ctrl_cost = _ctrl_cost(params.ctrl_cost_weight, action)
         info = {
@@ -279,7 +278,7 @@ class _PlanarWalker(MjxEnv):
         raise NotImplementedError
 
     def reward_and_done(self, data_before, data, action, params):
-        x_velocity = (data.qpos[0] - data_before.qpos[0]) / dt(params)
+        x_velocity = (data.qpos[0] - data_before.qpos[0]) / self.dt(params)
         healthy = self.is_healthy(data, params)
         forward_reward = params.forward_reward_weight * x_velocity
         healthy_reward = healthy * params.healthy_reward
@@ -399,16 +398,15 @@ class Humanoid(MjxEnv):
             + nbody * 6 * params.include_cfrc_ext_in_observation
         )
 
-    @staticmethod
-    def mass_center(data, params: HumanoidParams) -> jax.Array:
+    def mass_center(self, data, params: HumanoidParams) -> jax.Array:
         """x, y of ``sum_b m_b xipos_b / sum_b m_b`` (Gymnasium's ``mass_center``)."""
-        mass = params.model.body_mass
+        mass = self.model_constant(params, "body_mass")
         return (mass @ data.xipos / jnp.sum(mass))[:2]
 
     def reward_and_done(self, data_before, data, action, params: HumanoidParams):
         xy_before = self.mass_center(data_before, params)
         xy_after = self.mass_center(data, params)
-        x_velocity, y_velocity = (xy_after - xy_before) / dt(params)
+        x_velocity, y_velocity = (xy_after - xy_before) / self.dt(params)
         healthy = _within(data.qpos[2], params.healthy_z_range)
         forward_reward = params.forward_reward_weight * x_velocity
         healthy_reward = healthy * params.healthy_reward
@@ -456,8 +454,8 @@ class Reacher(MjxEnv):
     default_frame_skip = 2
     default_max_steps = 50
 
-    def __init__(self, xml_file: str | None = None) -> None:
-        super().__init__(xml_file)
+    def __init__(self, xml_file: str | None = None, backend: str | None = None) -> None:
+        super().__init__(xml_file, backend)
         self.fingertip = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "fingertip")
         self.target = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "target")
 
@@ -524,7 +522,7 @@ class Swimmer(MjxEnv):
         return self.nq + self.nv - 2 * params.exclude_current_positions_from_observation
 
     def reward_and_done(self, data_before, data, action, params: SwimmerParams):
-        x_velocity, y_velocity = (data.qpos[0:2] - data_before.qpos[0:2]) / dt(params)
+        x_velocity, y_velocity = (data.qpos[0:2] - data_before.qpos[0:2]) / self.dt(params)
         forward_reward = params.forward_reward_weight * x_velocity
         ctrl_cost = _ctrl_cost(params.ctrl_cost_weight, action)
         info = {
@@ -559,7 +557,7 @@ def _task_class(name: str) -> type[MjxEnv]:
 def params_keywords(cls: type[MjxEnv]) -> tuple[str, ...]:
     """The keywords ``make_task`` accepts for ``cls`` (Gymnasium's, plus ``max_steps``)."""
     fields = [f.name for f in dataclasses.fields(cls.params_class) if f.name != "model"]
-    return ("xml_file", "max_episode_steps", *fields)
+    return ("xml_file", "backend", "max_episode_steps", *fields)
 
 
 def make_task(name: str, **kwargs: Any) -> tuple[MjxEnv, MjxParams]:
@@ -568,7 +566,9 @@ def make_task(name: str, **kwargs: Any) -> tuple[MjxEnv, MjxParams]:
     Keywords are Gymnasium's constructor keywords of that task (``forward_reward_weight``,
     ``ctrl_cost_weight``, ``healthy_z_range``, ``reset_noise_scale``, ``frame_skip``,
     ``xml_file``, ``main_body`` as a body name or id, ...), ``max_steps`` (alias
-    ``max_episode_steps``, the time limit). Unknown keywords raise ``UserError``.
+    ``max_episode_steps``, the time limit) and ``backend``: ``"mjx"`` or ``"c"``
+    (envs/mjx/c_physics.py; default: MJX on accelerators, C on a CPU). Unknown keywords
+    raise ``UserError``.
     """
     cls = _task_class(name)
     allowed = params_keywords(cls)
@@ -577,7 +577,7 @@ def make_task(name: str, **kwargs: Any) -> tuple[MjxEnv, MjxParams]:
         raise UserError(
             f"MJX task {cls.name} does not take {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
         )
-    env = cls(xml_file=kwargs.pop("xml_file", None))
+    env = cls(xml_file=kwargs.pop("xml_file", None), backend=kwargs.pop("backend", None))
     if "max_episode_steps" in kwargs:
         kwargs["max_steps"] = kwargs.pop("max_episode_steps")
     if "main_body" in kwargs and isinstance(kwargs["main_body"], str):

@@ -14,7 +14,10 @@ Variants: "default" for every agent; "authors" for PPOC only, as the thesis auth
 trains it (``jaxplan.agents.ppoc.PPOCAuthors``).
 
 Preset options (all optional): ``total_steps`` (int, replaces the thesis' budget),
-``steps_scale`` (float, multiplies it), ``eval_envs`` (int), ``n_options`` (int).
+``steps_scale`` (float, multiplies it), ``eval_envs`` (int), ``n_options`` (int) and, for
+the MuJoCo settings, ``backend`` ("mjx" or "c": the physics engine, envs/mjx/c_physics.py;
+default MJX on accelerators, C on a CPU). The backend that ran is in each record's
+configuration (``env_kwargs``).
 """
 
 from __future__ import annotations
@@ -41,9 +44,11 @@ LABELS = {"ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP", "ppoem": "PPOEM", "ppo-l
 def training_config(algorithm: str, setting: str, options: Mapping[str, Any], variant: str = "default") -> TrainConfig:
     """The thesis' configuration for (algorithm, setting) in form ``variant``, adjusted by
     the preset options."""
-    unknown = sorted(set(options) - set(OPTIONS))
+    unknown = sorted(set(options) - set(OPTIONS) - {"backend"})
     if unknown:
-        raise ConfigError(f"unknown option {unknown[0]!r}; allowed: {', '.join(OPTIONS)}")
+        raise ConfigError(f"unknown option {unknown[0]!r}; allowed: {', '.join(OPTIONS)}, backend")
+    options = dict(options)
+    backend = options.pop("backend", None)
     for name, value in options.items():
         kind = OPTIONS[name]
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) if kind is float else (
@@ -55,10 +60,23 @@ def training_config(algorithm: str, setting: str, options: Mapping[str, Any], va
         overrides["eval_envs"] = int(options["eval_envs"])
     if "n_options" in options:
         overrides["n_options"] = int(options["n_options"])
+    if setting in MUJOCO_TASKS:
+        overrides["env_kwargs"] = (("backend", mujoco_backend(backend)),)
+    elif backend is not None:
+        raise ConfigError(f"option backend applies to the MuJoCo settings only ({', '.join(MUJOCO_TASKS)}), not {setting}")
     config = setting_config(algorithm, setting, **overrides)
     steps = int(options.get("total_steps", config.total_steps))
     steps = max(int(round(steps * float(options.get("steps_scale", 1.0)))), config.rollout_size)
     return config.replace(total_steps=steps).validate()
+
+
+def mujoco_backend(backend: Any) -> str:
+    """The physics backend of a MuJoCo setting: ``backend`` or the machine's default."""
+    from envs.mjx.base import BACKENDS, check_backend
+
+    if backend is not None and backend not in BACKENDS:
+        raise ConfigError(f"option backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    return check_backend(backend)
 
 
 def validate_configuration(cfg: Configuration) -> None:
@@ -80,7 +98,7 @@ def random_returns(env_name: str, env_kwargs: tuple[tuple[str, Any], ...], seeds
     if env_name in MUJOCO_TASKS.values():
         import gymnasium
 
-        env = gymnasium.make(env_name, **dict(env_kwargs))
+        env = gymnasium.make(env_name, **{k: v for k, v in env_kwargs if k != "backend"})
         means = []
         for seed in seeds:
             env.action_space.seed(seed)
