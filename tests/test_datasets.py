@@ -104,6 +104,7 @@ def test_pair_draws_are_uniform_over_far_pairs():
     assert abs(rate - expected) < 4 * np.sqrt(expected * (1 - expected) / len(keys))
 
 
+@pytest.mark.slow  # compiles the sampler traced, apart from the eager calls the other tests share
 def test_sample_tasks_under_jit_and_vmap():
     keys = jax.random.split(jax.random.PRNGKey(8), 2)
     fn = lambda k: datasets.sample_tasks(k, 4, **SMALL)

@@ -149,6 +149,7 @@ def test_changed_suite_does_not_resume_stale_partial(suite_file, tmp_path):
     assert len(marker.read_text().split()) == 4
 
 
+@pytest.mark.slow  # a CLI run on four host devices: make test-all
 def test_sharded_over_four_devices_gives_same_numbers(tmp_path):
     p = tmp_path / "fixture.toml"
     p.write_text(fixture_suite_text(seeds=3))  # 3 seeds on 4 devices: exercises the padding

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -26,11 +27,24 @@ def test_every_suite_file_parses_and_has_a_smoke_preset():
         assert "smoke" in s.presets, f"{s.name} has no smoke preset"
 
 
+@pytest.fixture(scope="session")
+def shared_datasets(tmp_path_factory) -> Path:
+    """One dataset folder for every smoke run of the test session (all workers): suites whose
+    smoke presets draw the same mazes generate them once (datasets are written atomically
+    and keyed by everything that defines them). Checkpoints stay per run."""
+    folder = tmp_path_factory.getbasetemp().parent / "smoke-datasets"
+    folder.mkdir(exist_ok=True)
+    return folder
+
+
 @pytest.mark.parametrize("name", SUITES)
-def test_smoke_preset_runs_and_meets_thresholds(name, tmp_path):
+def test_smoke_preset_runs_and_meets_thresholds(name, tmp_path, shared_datasets):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "datasets").symlink_to(shared_datasets, target_is_directory=True)
     r = subprocess.run(
         [sys.executable, "-m", "jaxplan", "bench", name, "--preset", "smoke", "--out", str(tmp_path),
-         "--cache", str(tmp_path / "cache")],
+         "--cache", str(cache)],
         capture_output=True, text=True, env=cli_env(), timeout=1200,
     )
     assert r.returncode == 0, r.stderr[-4000:]
