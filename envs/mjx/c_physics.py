@@ -97,14 +97,20 @@ class CPhysics:
         # zero-size results; they are filled in as empty arrays on the JAX side.
         self.returned = tuple(name for name in FIELDS if np.prod(self.shapes[name]) > 0)
         self.threads = _pool_size()
-        self._local = threading.local()
+        self._datas: dict[int, mujoco.MjData] = {}
+        self._lock = threading.Lock()
         self._pool: ThreadPoolExecutor | None = None
 
     # ------------------------------------------------------------------ host side
     def _data(self) -> mujoco.MjData:
-        data = getattr(self._local, "data", None)
+        """This thread's scratch ``MjData``. Kept in a dict by thread id, not in a
+        ``threading.local``: XLA calls back on threads Python did not start, and a local's
+        value does not outlive the call there (the next use of it crashes in MuJoCo)."""
+        key = threading.get_ident()
+        data = self._datas.get(key)
         if data is None:
-            data = self._local.data = mujoco.MjData(self.model)
+            with self._lock:
+                data = self._datas.setdefault(key, mujoco.MjData(self.model))
         return data
 
     def read(self, data: mujoco.MjData, state: np.ndarray, fields: dict[str, np.ndarray], i: int) -> None:
@@ -118,9 +124,12 @@ class CPhysics:
         return state, {name: np.empty((n, *self.shapes[name]), np.float32) for name in self.returned}
 
     def _map(self, n: int, work) -> None:
-        """``work(i)`` for i < n on the pool's threads, never on the caller's: XLA's callback
-        thread crashes inside MuJoCo when it steps more than one environment per call."""
-        threads = max(1, min(self.threads, n // self.ENVS_PER_THREAD))
+        """``work(i)`` for i < n: on the calling thread for small batches, else over the pool."""
+        threads = min(self.threads, n // self.ENVS_PER_THREAD)
+        if threads <= 1:
+            for i in range(n):
+                work(i)
+            return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="c-mujoco")
         bounds = np.linspace(0, n, threads + 1).astype(int)
