@@ -270,7 +270,9 @@ def test_visibility_option_reaches_the_training_maps():
     assert not np.array_equal(maps["ray"], maps["shadow"])
 
 
-@pytest.mark.parametrize("loss", ["standard", "reweighted"])
+# The reweighted case is the same sum with other pose weights (its time-step loss is checked
+# against numpy in tests/test_planners.py): make test-all.
+@pytest.mark.parametrize("loss", ["standard", pytest.param("reweighted", marks=pytest.mark.slow)])
 def test_an_episode_batch_takes_the_loss_of_all_its_time_step_samples(small_data, loss):
     """``batching = "episode"``: one planner call per fully observable episode, with the
     loss of every one of its time steps. Times the samples it holds, an episode batch's
