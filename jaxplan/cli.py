@@ -17,6 +17,7 @@ deadlock, ``jaxplan.runner.watchdog``) one line and exit status 3.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -126,7 +127,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    # SIGTERM (a job scheduler, `timeout`, `kill`) stops a sweep as Ctrl-C does: finished
+    # configurations stay in the partial file, nothing is half written.
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         args = _parser().parse_args(argv)
         if args.command == "list":

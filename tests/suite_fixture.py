@@ -4,6 +4,7 @@ quadratic, so the numbers depend on the seed, the algorithm and the options."""
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import jax
@@ -43,6 +44,8 @@ def run_configuration(cfg, ctx):
     crash = os.environ.get("JAXPLAN_TEST_CRASH_AT")
     if crash and cfg.label == crash:
         raise KeyboardInterrupt
+    if cfg.label == os.environ.get("JAXPLAN_TEST_SIGTERM_AT"):
+        os.kill(os.getpid(), signal.SIGTERM)
     if cfg.label == os.environ.get("JAXPLAN_TEST_STALL_AT"):  # a deadlock's signature: no CPU used
         time.sleep(120)
     marker = os.environ.get("JAXPLAN_TEST_MARKER")

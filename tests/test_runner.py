@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -210,6 +211,86 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
         res.atomic_write_text(target, "new")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.json"]
+
+
+def test_result_files_are_replaced_together(tmp_path, monkeypatch):
+    """A failure while the three files are written leaves every old one as it was (and no
+    temporary file); without one, all three are replaced."""
+    files = {tmp_path / n: "new" for n in ("results.json", "runs.csv", "table.md")}
+    for p in files:
+        p.write_text("old")
+    real_fdopen, opened = os.fdopen, []
+
+    def fail_on_the_third(fd, *args, **kwargs):
+        opened.append(fd)
+        if len(opened) == 3:
+            os.close(fd)
+            raise OSError("disk full")
+        return real_fdopen(fd, *args, **kwargs)
+
+    monkeypatch.setattr(os, "fdopen", fail_on_the_third)
+    with pytest.raises(OSError, match="disk full"):
+        res.atomic_write_texts(files)
+    assert all(p.read_text() == "old" for p in files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "runs.csv", "table.md"]
+    monkeypatch.setattr(os, "fdopen", real_fdopen)
+    res.atomic_write_texts(files)
+    assert all(p.read_text() == "new" for p in files)
+
+
+def test_bad_suite_file_types_are_one_line_errors(tmp_path):
+    """A file that is not UTF-8 and wrongly typed sections raise the runner's one-line errors
+    (which the CLI prints with exit status 2: test_bad_suite_files_exit_2_with_one_line)."""
+    from jaxplan.errors import ConfigError, UserError
+    from jaxplan.runner.suites import load_suite_file
+
+    p = tmp_path / "fixture.toml"
+    p.write_bytes(fixture_suite_text().encode() + b"# caf\xe9\n")
+    with pytest.raises(UserError, match="is not UTF-8 text"):
+        load_suite_file(p)
+    text = fixture_suite_text()
+    cases = [
+        ("table = 5\n" + text.replace('[table]\nmetric = "loss"\n', ""), "[table] must be a table"),
+        ("published = 5\n" + text.replace("[published.sgd.easy]\na = 0.5\n", ""), "[published.ALGORITHM] tables"),
+        (text.replace("a = 0.5", 'a = "high"'), "[published.ALGORITHM] tables"),
+    ]
+    for bad, message in cases:
+        p.write_text(bad)
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_suite_file(p)
+
+
+def test_a_partial_file_of_another_shape_is_a_one_line_error(suite_file, tmp_path):
+    out = tmp_path / "out"
+    d = out / "fixture" / "smoke"
+    d.mkdir(parents=True)
+    (d / ".partial-smoke.json").write_text('{"fingerprint": "x", "configurations": [1, 2]}')
+    r = _cli("bench", str(suite_file), "--out", str(out))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "is not one this runner wrote" in r.stderr.strip().splitlines()[-1]
+    r = _cli("bench", str(suite_file), "--out", str(out), "--fresh")  # --fresh starts over
+    assert r.returncode == 0, r.stderr
+
+
+def test_an_unwritable_output_is_found_before_anything_trains(suite_file, tmp_path):
+    out = tmp_path / "out"
+    (out / "fixture" / "smoke" / "table.md").mkdir(parents=True)  # not a file: cannot be replaced
+    marker = tmp_path / "ran.txt"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "it exists and is not a file" in r.stderr.strip().splitlines()[-1]
+    assert not marker.exists()  # nothing trained
+
+
+def test_sigterm_stops_a_sweep_as_ctrl_c_does(suite_file, tmp_path):
+    out = tmp_path / "out"
+    marker = tmp_path / "ran.txt"
+    r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_SIGTERM_AT="momentum/easy/a",
+             JAXPLAN_TEST_MARKER=str(marker))
+    assert r.returncode == 130 and "interrupted; finished configurations are kept" in r.stderr, r.stderr
+    d = out / "fixture" / "smoke"
+    assert not (d / "results.json").exists()
+    assert len(json.loads((d / ".partial-smoke.json").read_text())["configurations"]) == 2
 
 
 BAD_SUITES = {

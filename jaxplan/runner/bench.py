@@ -93,6 +93,23 @@ def _idle_limit_here() -> float:
     return limit if jax.default_backend() == "cpu" else 0.0
 
 
+RESULT_FILES = ("results.json", "runs.csv", "table.md")
+
+
+def check_writable(out_dir: Path) -> None:
+    """UserError unless the run's result files can be written in ``out_dir`` (created if
+    missing): found before the first configuration trains, not after the last."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        res.atomic_write_text(out_dir / ".write-check", "")
+        (out_dir / ".write-check").unlink()
+    except OSError as e:
+        raise UserError(f"cannot write in output folder {out_dir}: {e.strerror or e}") from None
+    for name in RESULT_FILES:
+        if (out_dir / name).exists() and not (out_dir / name).is_file():
+            raise UserError(f"cannot write {out_dir / name}: it exists and is not a file")
+
+
 def run_suite(
     suite: Suite,
     preset_name: str,
@@ -113,19 +130,13 @@ def run_suite(
             validate(cfg)
     watch_limit = _idle_limit_here()
     out_dir = output_dir(Path(out), suite, preset_name)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create output folder {out_dir}: {e.strerror or e}") from None
+    check_writable(out_dir)
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     ctx = Context(out_dir=out_dir, cache_dir=cache, log=log, fresh=fresh)
     seeds_used = configs[0].seeds
     fp = res.fingerprint(preset_name, seeds_used)
-    partial = res.PartialRun(out_dir, preset_name, fp)
+    partial = res.PartialRun(out_dir, preset_name, fp, fresh=fresh)
     keys = {c.label: configuration_key(module, c) for c in configs}
-    if fresh:
-        partial.clear()
-        partial.done = {}
     partial.keep_matching(keys)
     prov = provenance(argv)
     t_start = time.perf_counter()
@@ -187,9 +198,8 @@ def run_suite(
     # what `jaxplan report` renders again from results.json alone
     report.write_figures(doc, suite, out_dir)
     table = report.format_table(doc, suite)
-    res.atomic_write_text(out_dir / "runs.csv", res.runs_csv(records))
-    res.atomic_write_text(out_dir / "table.md", table)
-    res.atomic_write_text(out_dir / "results.json", res.to_json(doc))
+    res.atomic_write_texts({out_dir / "runs.csv": res.runs_csv(records), out_dir / "table.md": table,
+                            out_dir / "results.json": res.to_json(doc)})
     partial.clear()
     log(f"[{suite.name}/{preset_name}] wrote {out_dir}/results.json, runs.csv, table.md "
         f"(compile {compile_total:.1f}s, run {run_total:.1f}s)")

@@ -24,6 +24,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from jaxplan.errors import UserError
+
 FORMAT_VERSION = 2  # 2: partial runs keyed per configuration
 
 
@@ -47,6 +49,31 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_texts(files: Mapping[Path, str]) -> None:
+    """Replace several files together: every one is written to a temporary file first, and
+    only when all are written are they renamed into place (a failure before that leaves
+    every old file as it was)."""
+    temps: list[tuple[str, Path]] = []
+    try:
+        for path, text in files.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            temps.append((tmp, path))
+            with os.fdopen(fd, "wb") as f:
+                f.write(text.encode())
+                f.flush()
+                os.fsync(f.fileno())
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in temps:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        raise
 
 
 def _clean(x: Any) -> Any:
@@ -81,21 +108,38 @@ def configuration_key(label: str, options: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _partial_shape_ok(data: Any) -> bool:
+    """Whether ``data`` has the shape ``PartialRun.add`` writes."""
+    if not isinstance(data, dict) or not isinstance(data.get("fingerprint"), str):
+        return False
+    confs = data.get("configurations")
+    return isinstance(confs, dict) and all(
+        isinstance(e, dict) and isinstance(e.get("metrics"), list) and all(isinstance(m, dict) for m in e["metrics"])
+        and isinstance(e.get("compile_seconds"), (int, float)) and isinstance(e.get("run_seconds"), (int, float))
+        for e in confs.values())
+
+
 class PartialRun:
     """Finished configurations of an interrupted sweep, kept beside the results; each entry
     carries its ``configuration_key``."""
 
-    def __init__(self, out_dir: Path, preset: str, fp: str):
+    def __init__(self, out_dir: Path, preset: str, fp: str, fresh: bool = False):
+        """``fresh``: forget (and remove) what an earlier sweep left."""
         self.path = out_dir / f".partial-{preset}.json"
         self.fp = fp
         self.done: dict[str, dict[str, Any]] = {}
-        if self.path.exists():
+        if fresh:
+            self.clear()
+        elif self.path.exists():
             try:
                 data = json.loads(self.path.read_text())
-            except (OSError, json.JSONDecodeError):
-                data = {}
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                data = None
+            if not _partial_shape_ok(data):
+                raise UserError(f"partial results file {self.path} is not one this runner wrote (unreadable or of "
+                                "another shape); remove it, or rerun with --fresh to start the sweep over")
             if data.get("fingerprint") == fp:
-                self.done = data.get("configurations", {})
+                self.done = data["configurations"]
 
     def keep_matching(self, keys: Mapping[str, str]) -> None:
         """Forget finished configurations whose key differs from ``keys[label]`` (or that

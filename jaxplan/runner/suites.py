@@ -140,6 +140,10 @@ def _names(value: Any, where: str, allowed: tuple[str, ...] | None) -> list[str]
     return value
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) -> Suite:
     where = str(path)
     unknown = set(data) - KNOWN_KEYS
@@ -211,10 +215,16 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
         raise ConfigError(f"{where}: [table] better must be \"higher\" or \"lower\", got {table['better']!r}")
     if not isinstance(table.get("intervals", True), bool):
         raise ConfigError(f"{where}: [table] intervals must be true or false, got {table['intervals']!r}")
+    published = data.get("published", {})
+    if not isinstance(published, Mapping) or not all(
+            isinstance(t, Mapping) and all(_is_number(v) or (isinstance(v, Mapping) and all(map(_is_number, v.values())))
+                                           for v in t.values())
+            for t in published.values()):
+        raise ConfigError(f"{where}: [published.ALGORITHM] tables must map settings to numbers "
+                          "(or to tables of variants and numbers)")
     normalised = data.get("published_normalised", {})
     if not isinstance(normalised, Mapping) or not all(
-            isinstance(t, Mapping) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in t.values())
-            for t in normalised.values()):
+            isinstance(t, Mapping) and all(map(_is_number, t.values())) for t in normalised.values()):
         raise ConfigError(f"{where}: [published_normalised.ALGORITHM] tables must map settings to numbers")
     smoke = data.get("smoke", {})
     checks = tuple(smoke.get("checks", ())) if isinstance(smoke, Mapping) else ()
@@ -228,7 +238,7 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
         default=bool(data.get("default", False)),
         bench_preset=bench_preset,
         table=dict(table),
-        published=dict(data.get("published", {})),
+        published=dict(published),
         smoke_checks=checks,
         presets=presets,
         path=path,
@@ -238,9 +248,11 @@ def parse_suite(path: Path, data: Mapping[str, Any], check_module: bool = True) 
 
 def load_suite_file(path: Path, check_module: bool = True) -> Suite:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise UserError(f"cannot read suite file {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise UserError(f"suite file {path} is not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
