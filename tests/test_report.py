@@ -141,3 +141,28 @@ def test_seed_ranges():
     for bad in ("0", "9-5", "a-b", "-3", "2-"):
         with pytest.raises(UserError):
             _seed_list(bad)
+
+
+@pytest.mark.parametrize("folder", ["soap-corridor", "calvin-2d"])
+def test_curves_csv_is_every_curve_point_in_long_format(folder):
+    """curves.csv holds one row per (configuration, seed, step, metric) of the curves in
+    results.json: agents per seed, planners' older results as their mean over seeds."""
+    import csv
+    import io
+    import math
+
+    doc = report.load_results(REPO / "results" / folder)
+    suite = report.suite_of(doc)
+    rows = list(csv.DictReader(io.StringIO(report.curves_csv(doc, suite))))
+    assert tuple(rows[0]) == report.CURVE_COLUMNS and {r["suite"] for r in rows} == {folder}
+    expected = 0
+    for label, extra in doc["extras"].items():
+        if "curve_return" in extra:  # agents: (seeds, steps)
+            expected += sum(v is not None for row in extra["curve_return"] for v in row)
+            a, s, v = label.split("/")
+            first = next(r for r in rows if (r["algorithm"], r["setting"], r["variant"]) == (a, s, v))
+            assert float(first["value"]) == pytest.approx(next(x for x in extra["curve_return"][0] if x is not None))
+        else:  # planners: means over seeds per epoch
+            expected += sum(x is not None and math.isfinite(x) for m in ("val_loss", "success")
+                            for x in extra["curve"].get(m) or ())
+    assert len(rows) == expected > 0

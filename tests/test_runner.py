@@ -403,3 +403,24 @@ def test_versions_record_the_optional_baseline_packages_only_when_installed(monk
     assert v["torch"] == "9.9.9"
     assert "stable-baselines3" not in v and "sb3-contrib" not in v
     assert v["jax"] == real("jax")
+
+
+def test_git_dirty_counts_untracked_code_but_not_other_files(tmp_path):
+    from jaxplan.runner.provenance import git_commit
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "envs").mkdir()
+    (tmp_path / "envs" / "a.py").write_text("x = 1\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "a")
+    assert git_commit(tmp_path)["git_dirty"] is False
+    (tmp_path / "notes.txt").write_text("scratch")  # not code: still clean
+    assert git_commit(tmp_path)["git_dirty"] is False
+    (tmp_path / "envs" / "b.py").write_text("y = 2\n")  # untracked code a run could import
+    assert git_commit(tmp_path)["git_dirty"] is True
+    (tmp_path / "envs" / "b.py").unlink()
+    (tmp_path / "envs" / "a.py").write_text("x = 2\n")
+    assert git_commit(tmp_path)["git_dirty"] is True

@@ -165,6 +165,15 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds, extras=extras)
 
 
+def curve_rows(extra: Mapping[str, Any], seeds: Sequence[int]):
+    """curves.csv rows of one configuration: per seed, the mean return of the last 100
+    training episodes at each curve step (environment steps)."""
+    for seed, row in zip(seeds, extra.get("curve_return") or ()):
+        for step, value in zip(extra.get("curve_steps") or (), row):
+            if value is not None:
+                yield seed, int(step), "return", value
+
+
 def _finite(v: float) -> float | None:
     v = float(v)
     return v if math.isfinite(v) else None

@@ -45,11 +45,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -208,6 +209,21 @@ def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState,
 # ------------------------------------------------------------------------------ running
 
 
+def curve_rows(extra: Mapping[str, Any], seeds: Sequence[int]):
+    """curves.csv rows of one configuration: per seed and epoch, the validation loss and
+    (with curve mazes) the success rate; results from before per-seed curves were kept give
+    the mean over seeds, with seed "mean"."""
+    per_seed, curve = extra.get("curve_per_seed"), extra.get("curve") or {}
+    epochs = curve.get("epoch") or ()
+    for metric in ("val_loss", "success"):
+        rows = (per_seed or {}).get(metric)
+        pairs = zip(seeds, rows) if rows is not None else ([("mean", curve[metric])] if curve.get(metric) else [])
+        for seed, row in pairs:
+            for epoch, value in zip(epochs, row):
+                if value is not None and math.isfinite(value):
+                    yield seed, epoch, metric, value
+
+
 def timed_compile(fn, *args):
     """(``jax.jit(fn)`` compiled for ``args``, the seconds compiling took)."""
     t0 = time.perf_counter()
@@ -295,6 +311,12 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
             "epoch": list(range(1, len(history) + 1)),
             "val_loss": [float(np.mean(h["val_loss"])) for h in history],
             "success": [float(np.nanmean(h["curve_success"])) if data["curve_mazes"] else None for h in history],
+        },
+        # per seed (rows) and epoch (columns), for curves.csv
+        "curve_per_seed": {
+            "val_loss": np.asarray([h["val_loss"] for h in history], np.float64).T.tolist(),
+            "success": (np.asarray([h["curve_success"] for h in history], np.float64).T.tolist()
+                        if data["curve_mazes"] else None),
         },
         # How the test episodes ended, all seeds together (envs.navigation FAILURE_NAMES).
         "episode_ends": {name: int(np.sum(np.asarray(ev.failure) == i)) for i, name in enumerate(_failure_names())},

@@ -93,7 +93,7 @@ def _idle_limit_here() -> float:
     return limit if jax.default_backend() == "cpu" else 0.0
 
 
-RESULT_FILES = ("results.json", "runs.csv", "table.md")
+RESULT_FILES = ("results.json", "runs.csv", "table.md", report.CURVES_FILE)
 
 
 def check_writable(out_dir: Path) -> None:
@@ -198,8 +198,10 @@ def run_suite(
     # what `jaxplan report` renders again from results.json alone
     report.write_figures(doc, suite, out_dir)
     table = report.format_table(doc, suite)
+    curves = report.curves_csv(doc, suite)
     res.atomic_write_texts({out_dir / "runs.csv": res.runs_csv(records), out_dir / "table.md": table,
-                            out_dir / "results.json": res.to_json(doc)})
+                            out_dir / "results.json": res.to_json(doc),
+                            **({out_dir / report.CURVES_FILE: curves} if curves else {})})
     partial.clear()
     log(f"[{suite.name}/{preset_name}] wrote {out_dir}/results.json, runs.csv, table.md "
         f"(compile {compile_total:.1f}s, run {run_total:.1f}s)")

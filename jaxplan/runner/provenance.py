@@ -19,16 +19,22 @@ OPTIONAL_PACKAGES = ("torch", "stable-baselines3", "sb3-contrib")
 REPO = Path(__file__).resolve().parents[2]
 
 
-def git_commit() -> dict[str, Any]:
-    """The checkout's HEAD and whether tracked files differ from it."""
+# Folders whose untracked (and not ignored) files are code a run may have imported.
+CODE_FOLDERS = ("jaxplan", "envs", "benchmarks")
+
+
+def git_commit(repo: Path = REPO) -> dict[str, Any]:
+    """The checkout's HEAD and whether it differs from it: a tracked file changed, or an
+    untracked file in ``CODE_FOLDERS``."""
     def git(*args: str) -> str:
         return subprocess.run(
-            ["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10, check=True
+            ["git", *args], cwd=repo, capture_output=True, text=True, timeout=10, check=True
         ).stdout.strip()
 
     try:
         commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no")) or bool(
+            git("status", "--porcelain", "--untracked-files=all", "--", *CODE_FOLDERS))
     except (OSError, subprocess.SubprocessError):
         return {"git_commit": "unknown", "git_dirty": None}
     return {"git_commit": commit, "git_dirty": dirty}

@@ -13,7 +13,9 @@ direction; default: ``METRIC_BETTER`` by metric name, else higher).
 
 from __future__ import annotations
 
+import csv
 import inspect
+import io
 import json
 import math
 from pathlib import Path
@@ -269,6 +271,32 @@ def write_figures(doc: Mapping[str, Any], suite: Any, out_dir: Path) -> None:
                       f"{stats.CONFIDENCE:.0%} bootstrap band")
 
 
+CURVES_FILE = "curves.csv"
+CURVE_COLUMNS = ("suite", "algorithm", "setting", "variant", "seed", "step", "metric", "value")
+
+
+def curves_csv(doc: Mapping[str, Any], suite: Any) -> str | None:
+    """The learning curves of a run in long format (``CURVE_COLUMNS``), from the suite
+    module's ``curve_rows(extras of one configuration, its seeds) -> (seed, step, metric,
+    value) rows``; None for a suite without curves."""
+    rows_of = getattr(suite.module, "curve_rows", None)
+    if not callable(rows_of):
+        return None
+    seeds: dict[str, list[int]] = {}
+    for r in doc["records"]:
+        seeds.setdefault(f"{r['algorithm']}/{r['setting']}/{r['variant']}", []).append(r["seed"])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CURVE_COLUMNS)
+    rows = 0
+    for label, extra in (doc.get("extras") or {}).items():
+        algorithm, setting, variant = label.split("/")
+        for seed, step, metric, value in rows_of(extra, seeds.get(label, [])):
+            w.writerow([doc["suite"], algorithm, setting, variant, seed, step, metric, value])
+            rows += 1
+    return buf.getvalue() if rows else None
+
+
 # ---- reading results.json -------------------------------------------------------------------
 
 def results_path(where: str | Path) -> Path:
@@ -330,8 +358,9 @@ def report(folder: str | Path, suite_file: str | Path | None = None) -> Path:
     suite = suite_of(doc, suite_file)
     out_dir = Path(doc["_path"]).parent
     table = format_table(doc, suite)  # everything computed before anything is written
+    curves = curves_csv(doc, suite)
     write_figures(doc, suite, out_dir)
-    res.atomic_write_text(out_dir / "table.md", table)
+    res.atomic_write_texts({out_dir / "table.md": table, **({out_dir / CURVES_FILE: curves} if curves else {})})
     return out_dir / "table.md"
 
 
