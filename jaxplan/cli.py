@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="results", help="output folder (default: results)")
     b.add_argument("--cache", default=None, help="dataset/checkpoint cache (default: $JAXPLAN_CACHE or ~/.cache/jaxplan)")
     b.add_argument("--fresh", action="store_true", help="start over: ignore a partial earlier run and its training checkpoints instead of resuming")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a preset option (TOML value; KEY may be TABLE.KEY for an option sub-table), e.g. --set epochs=3")
     r = sub.add_parser("report", help="rewrite a results folder's table.md and figures from its results.json, "
                        "or compare two results of one suite")
     r.add_argument("results", nargs="+", metavar="RESULTS", help="results folder or results.json (one, or two to compare)")
@@ -66,6 +68,25 @@ def _seed_list(text: str) -> tuple[int, ...]:
     if not (first.isdigit() and last.isdigit()) or int(first) > int(last):
         raise UserError(f"--seeds must be a positive integer N or a range A-B with A <= B, got {text!r}")
     return tuple(range(int(first), int(last) + 1))
+
+
+def _overrides(items: list[str]) -> dict[str, object]:
+    """``--set KEY=VALUE`` items as options; VALUE is read as a TOML value (3, 0.5, true,
+    "text", [1, 2]), and as a string when it is not one."""
+    import re
+    import tomllib
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        key = key.strip()
+        if not eq or not re.fullmatch(r"[A-Za-z_][\w-]*(\.[A-Za-z_][\w-]*)?", key):
+            raise UserError(f"--set takes KEY=VALUE with KEY an option name (or TABLE.NAME), got {item!r}")
+        try:
+            out[key] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = text
+    return out
 
 
 def cmd_list() -> int:
@@ -95,6 +116,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         else:
             s = load_suite(name)
             jobs.append((s, args.preset or s.bench_preset))
+    overrides = _overrides(args.set)
+    if overrides:
+        jobs = [(s.with_options(preset, overrides), preset) for s, preset in jobs]
     for s, preset in jobs:  # validate everything before running anything
         s.preset(preset)
     out = Path(args.out)

@@ -424,3 +424,21 @@ def test_git_dirty_counts_untracked_code_but_not_other_files(tmp_path):
     (tmp_path / "envs" / "b.py").unlink()
     (tmp_path / "envs" / "a.py").write_text("x = 2\n")
     assert git_commit(tmp_path)["git_dirty"] is True
+
+
+def test_set_overrides_a_preset_option_and_keys_resume_by_it(suite_file, tmp_path):
+    """--set KEY=VALUE replaces a preset option for the run: recorded in the provenance, and
+    part of each configuration's resume key (a run with another value redoes everything)."""
+    out = tmp_path / "out"
+    r = _cli("bench", str(suite_file), "--out", str(out), "--set", "steps=3", JAXPLAN_TEST_CRASH_AT="momentum/easy/a")
+    assert r.returncode == 130, r.stderr
+    r = _cli("bench", str(suite_file), "--out", str(out), "--set", "steps=4")
+    assert r.returncode == 0 and "already done" not in r.stderr, r.stderr
+    doc = json.loads((out / "fixture" / "smoke" / "results.json").read_text())
+    assert doc["provenance"]["preset_options"]["steps"] == 4
+    four = [rec["metrics"] for rec in doc["records"]]
+    (suite_file.parent / "four.toml").write_text(suite_file.read_text().replace("steps = 10", "steps = 4"))
+    assert four == [rec["metrics"] for rec in _run(suite_file.parent / "four.toml", tmp_path / "toml")["records"]]
+    for bad, message in ((["--set", "steps"], "--set takes KEY=VALUE"), (["--set", "steps=-2"], "option steps must be")):
+        r = _cli("bench", str(suite_file), "--out", str(tmp_path / "bad"), *bad)
+        assert r.returncode == 2 and message in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr

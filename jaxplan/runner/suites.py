@@ -32,6 +32,7 @@ A suite file::
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import itertools
 import re
@@ -88,6 +89,25 @@ class Suite:
                 f"unknown preset {name!r} for suite {self.name}; allowed: {', '.join(self.presets)}"
             )
         return self.presets[name]
+
+    def with_options(self, preset: str, overrides: Mapping[str, Any]) -> "Suite":
+        """This suite with ``overrides`` set in preset ``preset``'s options: ``{"epochs": 3}``
+        or, for an option sub-table (a planner's own options), ``{"calvin.epochs": 3}``. The
+        options become the configurations' own, so a resumed run only reuses configurations
+        finished with the same values; the suite module validates them as it does the TOML's."""
+        p = self.preset(preset)
+        options = {k: dict(v) if isinstance(v, Mapping) else v for k, v in p.options.items()}
+        for key, value in overrides.items():
+            table, dot, name = key.rpartition(".")
+            if dot:
+                sub = options.setdefault(table, {})
+                if not isinstance(sub, dict):
+                    raise UserError(f"--set {key}: option {table!r} of preset {preset} is a value, not a table")
+                sub[name] = value
+            else:
+                options[key] = value
+        presets = {**self.presets, preset: dataclasses.replace(p, options=options)}
+        return dataclasses.replace(self, presets=presets)
 
     def configurations(self, preset: Preset, seeds: tuple[int, ...] | None = None) -> list[Configuration]:
         seeds = preset.seeds if seeds is None else seeds
