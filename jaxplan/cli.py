@@ -144,6 +144,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     if len(docs) == 1:
         path = report.report(args.results[0], args.suite)
         print(f"wrote {path} and the figures beside it")
+        stale = report.stale_files(docs[0], report.suite_of(docs[0], args.suite))
+        commit = str(docs[0].get("provenance", {}).get("git_commit", "?"))[:12]
+        if stale is None:
+            print(f"staleness unknown: the run's commit {commit} is not in this clone")
+        elif stale:
+            print(f"stale: {len(stale)} file(s) of the suite's code changed since the run's commit {commit}: "
+                  + ", ".join(stale))
+        else:
+            print(f"current: the suite's code is as at the run's commit {commit}")
         return 0
     report.check_same_suite(docs[0], docs[1])
     suite = report.suite_of(docs[0], args.suite)

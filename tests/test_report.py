@@ -166,3 +166,19 @@ def test_curves_csv_is_every_curve_point_in_long_format(folder):
             expected += sum(x is not None and math.isfinite(x) for m in ("val_loss", "success")
                             for x in extra["curve"].get(m) or ())
     assert len(rows) == expected > 0
+
+
+def test_stale_files_are_the_suites_code_changed_since_the_runs_commit():
+    import subprocess
+
+    doc = report.load_results(REPO / "results" / "soap-mujoco")
+    suite = report.suite_of(doc)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    changed = subprocess.run(["git", "diff", "--name-only", doc["provenance"]["git_commit"], "HEAD"], cwd=REPO,
+                             capture_output=True, text=True, check=True).stdout.split()
+    stale = report.stale_files(doc, suite)
+    assert stale and set(stale) <= set(changed)
+    assert "jaxplan/agents/suite.py" in stale and not set(stale) & set(report.RECORDING_FILES)
+    assert report.stale_files({**doc, "provenance": {"git_commit": head}}, suite) == []
+    assert report.stale_files({**doc, "provenance": {"git_commit": "0" * 40}}, suite) is None
+    assert report.stale_files({**doc, "provenance": {}}, suite) is None

@@ -352,6 +352,43 @@ def suite_of(doc: Mapping[str, Any], suite_file: str | Path | None = None) -> An
     return suite
 
 
+# Files that render or record results and do not change what a configuration computes.
+RECORDING_FILES = ("jaxplan/cli.py", "jaxplan/runner/report.py", "jaxplan/runner/stats.py",
+                   "jaxplan/runner/results.py", "jaxplan/runner/provenance.py")
+
+
+def stale_files(doc: Mapping[str, Any], suite: Any) -> list[str] | None:
+    """The files of the suite's code (its suite file and every repository module that
+    importing its module loads, in a fresh interpreter; ``RECORDING_FILES`` apart) that
+    differ between the commit the result ran and HEAD; None when that commit is unknown or
+    not in this clone. Modules a suite imports only inside its functions (an environment
+    made at run time) are not loaded by the import, so they are not counted."""
+    import subprocess
+    import sys
+
+    from jaxplan.runner.provenance import REPO
+
+    commit = (doc.get("provenance") or {}).get("git_commit")
+    if not isinstance(commit, str) or not commit or commit == "unknown":
+        return None
+    listing = ("import importlib, sys; importlib.import_module(sys.argv[1]); "
+               "print('\\n'.join(m.__file__ for m in list(sys.modules.values()) if getattr(m, '__file__', None)))")
+    try:
+        loaded = subprocess.run([sys.executable, "-c", listing, suite.module_name], cwd=REPO, capture_output=True,
+                                text=True, timeout=300, check=True).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    files = {Path(suite.path).resolve(), *(Path(f).resolve() for f in loaded)}
+    rel = sorted({str(f.relative_to(REPO)) for f in files if f.is_relative_to(REPO) and ".venv" not in f.parts}
+                 - set(RECORDING_FILES))
+    try:
+        out = subprocess.run(["git", "diff", "--name-only", commit, "HEAD", "--", *rel], cwd=REPO,
+                             capture_output=True, text=True, timeout=30, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return sorted(line for line in out.splitlines() if line)
+
+
 def report(folder: str | Path, suite_file: str | Path | None = None) -> Path:
     """Rewrite FOLDER/table.md and the figures from FOLDER/results.json; returns table.md's path."""
     doc = load_results(folder)
