@@ -117,6 +117,15 @@ def test_minibatches_are_a_permutation_and_sequences_keep_time_order():
     x = np.asarray(seq["x"])
     np.testing.assert_array_equal(np.diff(x, axis=1), 4)  # consecutive steps of one env
     assert sorted(x[:, 0].ravel().tolist()) == [0, 1, 2, 3]
+    # one env, more minibatches than envs: chunks of the rollout, shuffled, time order kept
+    config = TrainConfig(n_envs=1, n_steps=12, batch_size=3)
+    batch = {"x": jnp.arange(12).reshape(12, 1), "y": jnp.arange(12).reshape(12, 1) * 10}
+    chunks = _minibatches(batch, jax.random.key(0), config, sequences=True)
+    assert chunks["x"].shape == (4, 3, 1)  # (minibatch, time, envs)
+    x = np.asarray(chunks["x"])[..., 0]
+    np.testing.assert_array_equal(np.diff(x, axis=1), 1)
+    assert sorted(x[:, 0].tolist()) == [0, 3, 6, 9] and x[:, 0].tolist() != [0, 3, 6, 9]
+    np.testing.assert_array_equal(chunks["y"], chunks["x"] * 10)
 
 
 _orthogonal = jax.jit(nn.orthogonal, static_argnums=(1, 2, 3))

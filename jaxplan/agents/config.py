@@ -117,7 +117,7 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     ``normalize: true``, i.e. VecNormalize's observation normalisation and reward scaling.
     MuJoCo tasks (ant, halfcheetah, hopper, humanoid, reacher, swimmer, walker2d): rl-zoo's
     PPO defaults with observation normalisation ("normalize: true"): 1 env,
-    n_steps 2048, batch 64 (PPO-LSTM: the whole 2048-step sequence), 10 epochs, gamma 0.99,
+    n_steps 2048, batch 64 (PPO-LSTM: 64-step chunks of the rollout), 10 epochs, gamma 0.99,
     lambda 0.95, lr 3e-4, clip 0.2, 1e6 steps.
     (rl-zoo's VecNormalize also scales rewards; only observations are normalised here.)
     """
@@ -140,11 +140,11 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
             normalize_obs=algorithm == "ppo-lstm", normalize_reward=algorithm == "ppo-lstm",
         )
     elif setting in MUJOCO_TASKS:
-        # PPO-LSTM replays whole stored sequences: with one env that is the whole 2048-step
-        # rollout, one minibatch per epoch (the others: 32 minibatches of 64 steps).
+        # PPO-LSTM's minibatches are 64-step chunks of the one env's rollout, each from its
+        # stored memory (agents/core._minibatches), as sb3-contrib's recurrent buffer.
         base = dict(
             env=MUJOCO_TASKS[setting], env_kwargs=(), total_steps=1_000_000, n_envs=1, n_steps=2048,
-            batch_size=2048 if algorithm == "ppo-lstm" else 64, n_epochs=10, gamma=0.99, gae_lambda=0.95, ent_coef=0.0,
+            batch_size=64, n_epochs=10, gamma=0.99, gae_lambda=0.95, ent_coef=0.0,
             learning_rate=3e-4, clip_range=0.2, normalize_obs=True,
         )
     else:

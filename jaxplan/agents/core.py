@@ -240,7 +240,20 @@ def _minibatches(batch: PyTree, key: jax.Array, config: TrainConfig, sequences: 
     T, N = config.n_steps, config.n_envs
     size = min(config.batch_size, T * N)
     n_mb = (T * N) // size
-    if sequences:  # whole sequences: shuffle envs, keep time order
+    if sequences and N < n_mb:
+        # Fewer envs than minibatches (MuJoCo's one env): each env's rollout is cut into
+        # chunks of T / (n_mb / N) steps, shuffled, one chunk sequence per minibatch, as
+        # sb3-contrib's recurrent buffer does; each chunk starts from its stored memory
+        # (the recurrent loss reads it at the chunk's first step).
+        chunks = n_mb // N
+        length = T // chunks
+        perm = jax.random.permutation(key, chunks * N)
+
+        def split(x):
+            x = x[: chunks * length].reshape((chunks, length, N) + x.shape[2:])
+            x = jnp.moveaxis(x, 2, 1).reshape((chunks * N, length, 1) + x.shape[3:])
+            return jnp.take(x, perm, axis=0)
+    elif sequences:  # whole sequences: shuffle envs, keep time order
         perm = jax.random.permutation(key, N)
         per = N // n_mb
 

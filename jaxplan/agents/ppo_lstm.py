@@ -68,7 +68,8 @@ class PPOLSTM(Algorithm):
                 "first": traj.first, "memory": traj.memory}
 
     def loss(self, params, batch, config, spec, clip):
-        """``batch`` leaves are (T, envs, ...): whole sequences in time order."""
+        """``batch`` leaves are (T, envs, ...): sequences in time order (whole rollouts, or
+        chunks of one), each started from the memory stored at its first step."""
         start = jax.tree.map(lambda x: x[0], batch["memory"])
 
         def step(carry, inputs):
