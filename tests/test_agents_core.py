@@ -126,6 +126,11 @@ def test_minibatches_are_a_permutation_and_sequences_keep_time_order():
     np.testing.assert_array_equal(np.diff(x, axis=1), 1)
     assert sorted(x[:, 0].tolist()) == [0, 3, 6, 9] and x[:, 0].tolist() != [0, 3, 6, 9]
     np.testing.assert_array_equal(chunks["y"], chunks["x"] * 10)
+    from jaxplan.errors import ConfigError
+
+    TrainConfig(algorithm="ppo-lstm", n_envs=1, n_steps=12, batch_size=3).validate()
+    with pytest.raises(ConfigError, match="ppo-lstm trains on sequences"):  # 3 minibatches over 2 envs
+        TrainConfig(algorithm="ppo-lstm", n_envs=2, n_steps=3, batch_size=2).validate()
 
 
 _orthogonal = jax.jit(nn.orthogonal, static_argnums=(1, 2, 3))

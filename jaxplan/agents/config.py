@@ -97,10 +97,12 @@ class TrainConfig:
             raise ConfigError(
                 f"batch_size {self.batch_size} must divide n_envs * n_steps = {self.rollout_size}"
             )
-        if self.algorithm == "ppo-lstm" and mb % self.n_steps:
+        n_mb = self.rollout_size // mb
+        if self.algorithm == "ppo-lstm" and not (
+                mb % self.n_steps == 0 or (self.n_envs < n_mb and n_mb % self.n_envs == 0 and self.n_steps % (n_mb // self.n_envs) == 0)):
             raise ConfigError(
-                f"ppo-lstm trains on whole rollout sequences: batch_size {self.batch_size} must be "
-                f"a multiple of n_steps {self.n_steps}"
+                f"ppo-lstm trains on sequences: batch_size {self.batch_size} must be a multiple of n_steps "
+                f"{self.n_steps} (whole rollouts), or cut each env's rollout into equal chunks (one per minibatch)"
             )
         return self
 
