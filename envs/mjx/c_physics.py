@@ -93,8 +93,8 @@ class CPhysics:
         self.post_constraint = post_constraint
         self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
         self.shapes = field_shapes(model)
-        # Empty fields (no tendons) stay out of the callback, whose batched form mishandles
-        # zero-size results; they are filled in as empty arrays on the JAX side.
+        # Empty fields (a model without tendons) are not passed through the callback; the
+        # JAX side fills them in as empty arrays.
         self.returned = tuple(name for name in FIELDS if np.prod(self.shapes[name]) > 0)
         self.threads = _pool_size()
         self._datas: dict[int, mujoco.MjData] = {}
@@ -104,8 +104,9 @@ class CPhysics:
     # ------------------------------------------------------------------ host side
     def _data(self) -> mujoco.MjData:
         """This thread's scratch ``MjData``. Kept in a dict by thread id, not in a
-        ``threading.local``: XLA calls back on threads Python did not start, and a local's
-        value does not outlive the call there (the next use of it crashes in MuJoCo)."""
+        ``threading.local``: XLA calls back on threads Python did not start, and there a
+        local's ``MjData``, used for a second environment of the same call, crashed the
+        process inside MuJoCo (tests/test_mjx_envs.py runs batches on that thread)."""
         key = threading.get_ident()
         data = self._datas.get(key)
         if data is None:
