@@ -183,7 +183,8 @@ def check_backend(backend: str | None) -> str:
 
 
 class MjxEnv(Environment[MjxState, MjxParams]):
-    """Base class of a Gymnasium v5 MuJoCo task stepped with MJX.
+    """Base class of a Gymnasium v5 MuJoCo task, stepped with MJX (``backend="mjx"``) or
+    with C MuJoCo from inside the program (``"c"``, envs/mjx/c_physics.py).
 
     Subclasses define ``params_class``, ``default_xml``, ``default_frame_skip``,
     ``default_max_steps``, ``post_constraint`` (whether the task reads ``cfrc_ext``) and the
