@@ -207,6 +207,13 @@ def test_suite_options_are_validated():
         training_config("ppo", "cartpole", {"epochs": 3})
     with pytest.raises(ConfigError, match="positive int"):
         training_config("ppo", "cartpole", {"total_steps": -5})
+    # the MuJoCo settings' physics backend: recorded in env_kwargs, resolved when not given
+    assert training_config("ppo", "reacher", {"backend": "mjx"}).env_kwargs == (("backend", "mjx"),)
+    assert dict(training_config("ppo", "reacher", {}).env_kwargs)["backend"] in ("mjx", "c")
+    with pytest.raises(ConfigError, match="backend must be one of mjx, c"):
+        training_config("ppo", "reacher", {"backend": "warp"})
+    with pytest.raises(ConfigError, match="MuJoCo settings only"):
+        training_config("ppo", "cartpole", {"backend": "c"})
 
 
 def test_random_policy_baseline_matches_gymnasium_cartpole():
