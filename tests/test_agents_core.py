@@ -214,6 +214,17 @@ def test_suite_options_are_validated():
         training_config("ppo", "reacher", {"backend": "warp"})
     with pytest.raises(ConfigError, match="MuJoCo settings only"):
         training_config("ppo", "cartpole", {"backend": "c"})
+    # the resolved backend is part of the resume key; other settings keep their options as written
+    from jaxplan.agents import suite
+    from jaxplan.runner.api import Configuration
+    from jaxplan.runner.bench import configuration_key
+
+    def key(setting, **options):
+        return configuration_key(suite, Configuration("s", "p", "ppo", setting, "default", (0,), options, 1))
+
+    default = dict(training_config("ppo", "reacher", {}).env_kwargs)["backend"]
+    assert key("reacher") == key("reacher", backend=default) != key("reacher", backend={"c": "mjx", "mjx": "c"}[default])
+    assert suite.resume_options(Configuration("s", "p", "ppo", "cartpole", "default", (0,), {"total_steps": 5}, 1)) == {"total_steps": 5}
 
 
 def test_random_policy_baseline_matches_gymnasium_cartpole():

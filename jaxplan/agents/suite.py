@@ -79,6 +79,16 @@ def mujoco_backend(backend: Any) -> str:
     return check_backend(backend)
 
 
+def resume_options(cfg: Configuration) -> dict[str, Any]:
+    """What a configuration runs with (the runner's resume key): the preset options, with a
+    MuJoCo setting's backend resolved when the preset names none, so that a sweep resumed
+    on another kind of machine does not reuse configurations the other engine ran."""
+    options = dict(cfg.options)
+    if cfg.setting in MUJOCO_TASKS and "backend" not in options:
+        options["backend"] = mujoco_backend(None)
+    return options
+
+
 def validate_configuration(cfg: Configuration) -> None:
     """Raise ConfigError for a bad (algorithm, variant) pair or option before anything runs."""
     training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
