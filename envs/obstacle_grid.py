@@ -135,6 +135,18 @@ def _chunk(keys: jax.Array, size: int, trajectories: int, corner_rule: bool):
     return jax.vmap(lambda k: _one_map(k, size, GRID_SHAPES[size], trajectories, corner_rule))(keys)
 
 
+def in_chunks(fn, *arrays):
+    """``fn`` over the leading axis of ``arrays`` in calls of ``CHUNK`` rows (the last call
+    repeats the last row; its extra results are dropped): one compiled shape whatever the
+    number of maps."""
+    n = arrays[0].shape[0]
+    parts = []
+    for begin in range(0, n, CHUNK):
+        take = np.minimum(np.arange(begin, begin + CHUNK), n - 1)
+        parts.append(jax.tree.map(lambda x: x[: min(CHUNK, n - begin)], fn(*(a[take] for a in arrays))))
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+
+
 def make_gridworld_dataset(seed: int, num: int, size: int, trajectories: int = TRAJECTORIES,
                            corner_rule: bool = False) -> GridworldData:
     """``num`` maps of ``size`` x ``size`` (a key of ``GRID_SHAPES``) with ``trajectories``
@@ -143,11 +155,8 @@ def make_gridworld_dataset(seed: int, num: int, size: int, trajectories: int = T
     if size not in GRID_SHAPES:
         raise ValueError(f"no obstacle settings for size {size}; allowed: {', '.join(map(str, GRID_SHAPES))}")
     keys = jax.vmap(jax.random.fold_in, (None, 0))(jax.random.key(seed), jnp.arange(num))
-    parts = []
-    for begin in range(0, num, CHUNK):
-        take = np.minimum(np.arange(begin, begin + CHUNK), num - 1)  # the last call repeats map num - 1
-        parts.append(jax.tree.map(lambda x: np.asarray(x)[: min(CHUNK, num - begin)], _chunk(keys[take], size, trajectories, corner_rule)))
-    walls, goal, start, poses, actions, lengths = (np.concatenate(xs) for xs in zip(*parts))
+    out = in_chunks(lambda k: _chunk(k, size, trajectories, corner_rule), keys)
+    walls, goal, start, poses, actions, lengths = (np.asarray(x) for x in out)
     return GridworldData(walls=walls, target=goal, start=start, poses=poses, actions=actions, lengths=lengths)
 
 

@@ -211,21 +211,10 @@ def _facts(keys: jax.Array, walls: jax.Array, target: jax.Array, corner_rule: bo
     return distance, limit, jax.vmap(obstacle_grid.random_start)(keys, distance)
 
 
-def _in_chunks(fn, *arrays):
-    """``fn`` over the leading axis in calls of ``obstacle_grid.CHUNK`` rows (the last call
-    repeats the last row): one compiled shape whatever the number of maps."""
-    n, chunk = arrays[0].shape[0], obstacle_grid.CHUNK
-    parts = []
-    for begin in range(0, n, chunk):
-        take = np.minimum(np.arange(begin, begin + chunk), n - 1)
-        parts.append(jax.tree.map(lambda x: x[: min(chunk, n - begin)], fn(*(a[take] for a in arrays))))
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-
-
 def _map_set(key: jax.Array, walls, target, labels, config: StaticConfig) -> MapSet:
     walls, target = jnp.asarray(walls, bool), jnp.asarray(target, jnp.int32)
     facts = partial(_facts, corner_rule=config.corner_rule, unit_cost=config.unit_cost)
-    distance, limit, start = _in_chunks(facts, jax.random.split(key, walls.shape[0]), walls, target)
+    distance, limit, start = obstacle_grid.in_chunks(facts, jax.random.split(key, walls.shape[0]), walls, target)
     return MapSet(maps=level_maps(walls, target), labels=jnp.asarray(labels, jnp.float32), walls=walls,
                   target=target, distance=distance, limit=limit, start=start)
 
@@ -234,7 +223,7 @@ def _labels(variant: str, config: StaticConfig, walls, target, demonstrations=No
     if variant == "demonstrations":
         return obstacle_grid.demonstration_labels(demonstrations)
     labels = jax.jit(jax.vmap(lambda w, t: obstacle_grid.optimal_labels(w, t, config.corner_rule, config.unit_cost)))
-    return _in_chunks(labels, jnp.asarray(walls, bool), jnp.asarray(target, jnp.int32))
+    return obstacle_grid.in_chunks(labels, jnp.asarray(walls, bool), jnp.asarray(target, jnp.int32))
 
 
 def load_data(setting: str, variant: str, o: Mapping[str, Any], config: StaticConfig,
