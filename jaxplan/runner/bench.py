@@ -197,11 +197,8 @@ def run_suite(
     doc = {"suite": suite.name, "preset": preset_name, "provenance": prov, "records": records, "extras": extras}
     # what `jaxplan report` renders again from results.json alone
     report.write_figures(doc, suite, out_dir)
-    table = report.format_table(doc, suite)
-    curves = report.curves_csv(doc, suite)
-    res.atomic_write_texts({out_dir / "runs.csv": res.runs_csv(records), out_dir / "table.md": table,
-                            out_dir / "results.json": res.to_json(doc),
-                            **({out_dir / report.CURVES_FILE: curves} if curves else {})})
+    res.atomic_write_texts({out_dir / "runs.csv": res.runs_csv(records), out_dir / "results.json": res.to_json(doc),
+                            **report.rendered_files(doc, suite, out_dir)})
     partial.clear()
     log(f"[{suite.name}/{preset_name}] wrote {out_dir}/results.json, runs.csv, table.md "
         f"(compile {compile_total:.1f}s, run {run_total:.1f}s)")

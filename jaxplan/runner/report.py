@@ -389,15 +389,21 @@ def stale_files(doc: Mapping[str, Any], suite: Any) -> list[str] | None:
     return sorted(line for line in out.splitlines() if line)
 
 
+def rendered_files(doc: Mapping[str, Any], suite: Any, out_dir: Path) -> dict[Path, str]:
+    """The text files rendered from a results document: table.md, and curves.csv for a
+    suite with curves."""
+    curves = curves_csv(doc, suite)
+    return {out_dir / "table.md": format_table(doc, suite), **({out_dir / CURVES_FILE: curves} if curves else {})}
+
+
 def report(folder: str | Path, suite_file: str | Path | None = None) -> Path:
     """Rewrite FOLDER/table.md and the figures from FOLDER/results.json; returns table.md's path."""
     doc = load_results(folder)
     suite = suite_of(doc, suite_file)
     out_dir = Path(doc["_path"]).parent
-    table = format_table(doc, suite)  # everything computed before anything is written
-    curves = curves_csv(doc, suite)
+    files = rendered_files(doc, suite, out_dir)  # everything computed before anything is written
     write_figures(doc, suite, out_dir)
-    res.atomic_write_texts({out_dir / "table.md": table, **({out_dir / CURVES_FILE: curves} if curves else {})})
+    res.atomic_write_texts(files)
     return out_dir / "table.md"
 
 

@@ -29,32 +29,10 @@ from jaxplan.errors import UserError
 FORMAT_VERSION = 2  # 2: partial runs keyed per configuration
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder and os.replace: never half written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
 def atomic_write_texts(files: Mapping[Path, str]) -> None:
-    """Replace several files together: every one is written to a temporary file first, and
-    only when all are written are they renamed into place (a failure before that leaves
-    every old file as it was)."""
+    """Replace one or several files together: every one is written to a temporary file in
+    its folder first, and only when all are written are they renamed into place (a failure
+    before that leaves every old file as it was, and no temporary file)."""
     temps: list[tuple[str, Path]] = []
     try:
         for path, text in files.items():
@@ -74,6 +52,11 @@ def atomic_write_texts(files: Mapping[Path, str]) -> None:
             except FileNotFoundError:
                 pass
         raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """One file, never half written (``atomic_write_texts``)."""
+    atomic_write_texts({path: text})
 
 
 def _clean(x: Any) -> Any:
