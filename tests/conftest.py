@@ -12,6 +12,9 @@ REPO = TESTS.parent
 # again. Benchmarks do not use it by default, so the compile seconds they report are real
 # compilations.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(sys.prefix) / "jax-cache-tests"))
+# Every program, not only those over JAX's default one second of compile: the CLI tests run
+# the same small programs in many short subprocesses, and each would compile them again.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 sys.path.insert(0, str(TESTS))
 
 

@@ -139,7 +139,7 @@ def test_calvin_scores_match_the_thesis_equations(embodied):
     model = CALVIN(num_actions=A_, terminal_action=done, iterations=4, num_orientations=O, hidden=6, gamma=0.95)
     rng = np.random.default_rng(1)
     obs = rng.uniform(size=(1, 7, 6, 3)).astype(np.float32)
-    params = model.init(jax.random.key(3), jnp.asarray(obs))
+    params = jax.jit(model.init)(jax.random.key(3), jnp.asarray(obs))
     # Non-zero rewards (they start at zero) so every term of R is exercised.
     params = jax.tree_util.tree_map(lambda x: x, params)
     inner = dict(params["params"])
@@ -147,14 +147,15 @@ def test_calvin_scores_match_the_thesis_equations(embodied):
     inner["fail_reward"] = jnp.asarray(0.7, jnp.float32)
     inner["motion_weights"] = inner["motion_weights"] * 0.1  # a soft P (10 W is near one-hot)
     params = {"params": inner}
-    plan = model.apply(params, jnp.asarray(obs))
+    apply = jax.jit(model.apply)
+    plan = apply(params, jnp.asarray(obs))
     Vr, Qr = np_calvin(params, obs[0].astype(np.float64), A_, O, 4, 0.95, done)
     np.testing.assert_allclose(np.asarray(plan.scores[0]), Qr, rtol=2e-4, atol=2e-4)
     np.testing.assert_allclose(np.asarray(plan.value[0]), Vr, rtol=2e-4, atol=2e-4)
     # Warm start: V_0 given instead of max_a R.
     v0 = rng.normal(size=plan.value.shape).astype(np.float32)
-    warm = model.apply(params, jnp.asarray(obs), v0=jnp.asarray(v0), warm=jnp.array([True]))
-    cold = model.apply(params, jnp.asarray(obs), v0=jnp.asarray(v0), warm=jnp.array([False]))
+    warm = apply(params, jnp.asarray(obs), v0=jnp.asarray(v0), warm=jnp.array([True]))
+    cold = apply(params, jnp.asarray(obs), v0=jnp.asarray(v0), warm=jnp.array([False]))
     np.testing.assert_allclose(cold.scores, plan.scores, rtol=1e-5, atol=1e-5)
     assert not np.allclose(warm.scores, plan.scores)
 
@@ -179,12 +180,12 @@ def test_gradients_flow_through_the_planning_loop(algorithm, embodied):
     A_ = 5 if embodied else 9
     batch = L.Batch(maps=maps, poses=jnp.asarray(poses), actions=jnp.asarray(rng.integers(0, A_, size=(B, T))),
                     time=jnp.array([0, 2, 3]), length=jnp.array([4, 3, 4]))
-    params = model.init(jax.random.key(0), maps)
+    params = jax.jit(model.init)(jax.random.key(0), maps)
 
     def loss(p):
         return L.planner_loss(model.apply(p, maps), batch, reweighted=True, beta=0.25, done_action=A_ - 1, terms=("lq",))[0]
 
-    grads = jax.grad(loss)(params)["params"]
+    grads = jax.jit(jax.grad(loss))(params)["params"]
     for path, g in jax.tree_util.tree_leaves_with_path(grads):
         assert np.all(np.isfinite(g)), path
     inner = grads[{"calvin": "motion_weights", "vin": "q_value_kernel", "gppn": "lstm_hidden"}[algorithm]]
@@ -556,7 +557,7 @@ def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, 
     O = 8 if embodied else 1
     model = make_model("vin", embodied, iterations, hidden=8, vin_q_channels=q_channels)
     maps = jax.random.uniform(jax.random.key(1), (3, 9, 10, 3))
-    params = model.init(jax.random.key(0), maps)
+    params = jax.jit(model.init)(jax.random.key(0), maps)
     params = {"params": {**params["params"], "q_value_kernel": params["params"]["q_value_kernel"] * 0.15}}
     conv = lambda x, k: jax.lax.conv_general_dilated(x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
@@ -574,11 +575,11 @@ def test_vin_through_the_shared_kernel_equals_a_plain_vin(embodied, q_channels, 
         scores = scores.transpose(0, 4, 3, 1, 2)
         return scores if embodied else scores[:, :, 0]
 
-    ours = model.apply(params, maps).scores
-    np.testing.assert_allclose(ours, plain_scores(params), rtol=1e-5, atol=1e-5)
+    ours = jax.jit(model.apply)(params, maps).scores
+    np.testing.assert_allclose(ours, jax.jit(plain_scores)(params), rtol=1e-5, atol=1e-5)
     w = jnp.asarray(np.random.default_rng(3).normal(size=ours.shape), jnp.float32)
-    g_ours = jax.grad(lambda p: jnp.sum(w * model.apply(p, maps).scores))(params)
-    g_plain = jax.grad(lambda p: jnp.sum(w * plain_scores(p)))(params)
+    g_ours = jax.jit(jax.grad(lambda p: jnp.sum(w * model.apply(p, maps).scores)))(params)
+    g_plain = jax.jit(jax.grad(lambda p: jnp.sum(w * plain_scores(p))))(params)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g_ours), jax.tree_util.tree_leaves(g_plain)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
         unused = iterations == 0 and "q_value" in jax.tree_util.keystr(path)  # no backup: no gradient
@@ -596,17 +597,19 @@ def test_vin_starts_from_the_reference_initialisers_so_its_iteration_does_not_bl
     walls = jax.vmap(lambda k: wilson_maze(k, 7, 7))(jax.random.split(jax.random.key(0), 4))
     maps = jnp.stack([walls.astype(jnp.float32), jnp.zeros(walls.shape)], -1).at[:, 7, 7, 1].set(1.0)
     peaks = []
+    init, apply = jax.jit(model.init), jax.jit(model.apply)
     for seed in range(9):
-        params = model.init(jax.random.key(seed), maps)["params"]
+        params = init(jax.random.key(seed), maps)["params"]
         for name, fan_in in (("q_reward_kernel", 9), ("q_reward_bias", 9), ("q_value_kernel", 9), ("q_value_bias", 9),
                              ("policy", 40), ("reward_hidden", 18)):
             leaf = params[name]["kernel"] if isinstance(params[name], dict) else params[name]
             assert float(jnp.abs(leaf).max()) <= fan_in ** -0.5, (name, seed)
-        peaks.append(float(jnp.abs(model.apply({"params": params}, maps).value).max()))
+        peaks.append(float(jnp.abs(apply({"params": params}, maps).value).max()))
     assert "bias" not in params["reward"] and "bias" not in params["policy"]
     assert np.median(peaks) < 1e3, peaks
     deep = make_model("vin", False, 100, hidden=64)
     loss = lambda p: jnp.sum(jax.nn.log_softmax(deep.apply(p, maps).scores, axis=1)[:, 0])
+    deep_init, deep_grad = jax.jit(deep.init), jax.jit(jax.grad(loss))
     for seed in range(5):
-        grads = jax.grad(loss)(deep.init(jax.random.key(seed), maps))
+        grads = deep_grad(deep_init(jax.random.key(seed), maps))
         assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads)), seed

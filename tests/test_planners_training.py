@@ -264,7 +264,7 @@ def test_visibility_option_reaches_the_training_maps():
         configs[rule], _ = suite.planner_config(
             Configuration("calvin-2d", "x", "calvin", "partially-observable", "standard", (0,), opts))
     assert configs["ray"].visibility == "ray" and configs["shadow"].visibility == "shadow"
-    data = datasets.make_dataset(4, 6, height_cells=4, width_cells=4, min_moves=4)
+    data = datasets.make_dataset(5, 6, height_cells=3, width_cells=3, min_moves=4)  # test_planners.py's mazes
     maps = {rule: np.asarray(make_samples(c.env(), data).maps) for rule, c in configs.items()}
     assert maps["ray"].shape == maps["shadow"].shape
     assert not np.array_equal(maps["ray"], maps["shadow"])
