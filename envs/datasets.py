@@ -35,8 +35,16 @@ import numpy as np
 from flax import struct
 
 from envs import grid, maze
+from jaxplan.code_digest import KERNEL_MODULES, NATIVE_SOURCES, source_digest
 
-FORMAT_VERSION = 1  # bump when the generation procedure or the file layout changes
+FORMAT_VERSION = 1  # bump when the file layout changes
+# The code that generates a dataset: its digest is part of the cache key (jaxplan.code_digest).
+GENERATOR_MODULES = ("envs.datasets", "envs.maze", "envs.grid") + KERNEL_MODULES
+
+
+def generator_digest() -> str:
+    """Digest of the generating code (``GENERATOR_MODULES`` and the native kernels)."""
+    return source_digest(GENERATOR_MODULES, NATIVE_SOURCES)
 MAX_TARGET_DRAWS = 64
 # Tasks per compiled call of the task sampler (sample_tasks and make_dataset, outside traced
 # code). The last call pads to this size, so one compiled program serves every number of tasks
@@ -362,8 +370,9 @@ def default_cache_dir() -> Path:
 
 
 def dataset_cache_path(cache_dir: str | os.PathLike | None = None, **params) -> Path:
-    """The .npz file of a parameter set: a hash of the parameters and FORMAT_VERSION."""
-    key = json.dumps({"format_version": FORMAT_VERSION, **params}, sort_keys=True)
+    """The .npz file of a parameter set: a hash of the parameters, FORMAT_VERSION and the
+    generating code's digest."""
+    key = json.dumps({"format_version": FORMAT_VERSION, "code": generator_digest(), **params}, sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
     kind = "embodied" if params.get("embodied") else "grid"
     return Path(cache_dir or default_cache_dir()) / f"maze_{kind}_{digest}.npz"
@@ -409,8 +418,9 @@ def load_or_make_dataset(
 ) -> Dataset:
     """``make_dataset`` with an on-disk cache (``default_cache_dir()`` unless given).
 
-    The file is keyed by the parameters that define the data (not ``batch_size``) and
-    ``FORMAT_VERSION``, and stores them and ``dataset_statistics`` as metadata.
+    The file is keyed by the parameters that define the data (not ``batch_size``),
+    ``FORMAT_VERSION`` and ``generator_digest()``, and stores them and
+    ``dataset_statistics`` as metadata.
     """
     if max_len is None:
         max_len = _default_max_len(height_cells, width_cells, embodied)
@@ -423,13 +433,15 @@ def load_or_make_dataset(
     if path.exists():
         try:
             dataset, meta = load_dataset(path)
-            if meta.get("params") == params and meta.get("format_version") == FORMAT_VERSION:
+            if (meta.get("params") == params and meta.get("format_version") == FORMAT_VERSION
+                    and meta.get("code") == generator_digest()):
                 return dataset
         except Exception:  # noqa: BLE001
             pass  # unreadable or foreign file: regenerate and overwrite
     dataset = make_dataset(**params, batch_size=batch_size)
     meta = dict(
-        format_version=FORMAT_VERSION, params=params, stats=dataset_statistics(dataset, embodied)
+        format_version=FORMAT_VERSION, code=generator_digest(), params=params,
+        stats=dataset_statistics(dataset, embodied)
     )
     save_dataset(dataset, path, meta)
     return dataset

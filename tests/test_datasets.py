@@ -244,6 +244,10 @@ def test_cache_keys_and_locations(tmp_path, monkeypatch):
     assert p0 != datasets.dataset_cache_path(tmp_path, **{**base, "embodied": True})
     monkeypatch.setattr(datasets, "FORMAT_VERSION", datasets.FORMAT_VERSION + 1)
     assert p0 != datasets.dataset_cache_path(tmp_path, **base)
+    monkeypatch.setattr(datasets, "FORMAT_VERSION", datasets.FORMAT_VERSION - 1)
+    assert p0 == datasets.dataset_cache_path(tmp_path, **base)
+    monkeypatch.setattr(datasets, "generator_digest", lambda: "changed generator code")
+    assert p0 != datasets.dataset_cache_path(tmp_path, **base)
     monkeypatch.setenv("JAXPLAN_CACHE", str(tmp_path / "env"))
     assert datasets.default_cache_dir() == tmp_path / "env"
     assert datasets.dataset_cache_path(None, **base).parent == tmp_path / "env"

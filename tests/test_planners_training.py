@@ -96,9 +96,12 @@ def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_
     np.testing.assert_allclose(m_single.val_loss, m1.val_loss[1], rtol=1e-4)
     # Checkpoint round trip, then the next epoch equals the uninterrupted one.
     path = tmp_path / "ckpt.npz"
-    suite.save_checkpoint(path, one, [{"val_loss": [1.0, 2.0]}])
-    restored, history = suite.load_checkpoint(path, state)
-    assert history == [{"val_loss": [1.0, 2.0]}]
+    segments = suite.add_segment(suite.add_segment([], {"started": "a"}, 1), {"started": "b"}, 2)
+    assert suite.add_segment(segments, {"started": "b"}, 3) == [{"started": "a", "epochs": [1, 1]},
+                                                                {"started": "b", "epochs": [2, 3]}]
+    suite.save_checkpoint(path, one, [{"val_loss": [1.0, 2.0]}], segments)
+    restored, history, saved_segments = suite.load_checkpoint(path, state)
+    assert history == [{"val_loss": [1.0, 2.0]}] and saved_segments == segments
     for x, y in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(restored)):
         np.testing.assert_array_equal(x, y)
     two_direct, _ = vepoch(one)
@@ -153,6 +156,7 @@ class FakeContext:
     kill_after_epoch: int | None = None
     fresh: bool = False
     messages: list = field(default_factory=list)
+    segment: dict = field(default_factory=lambda: {"started": "now", "git_commit": "c"})
 
     def progress(self, message: str) -> None:
         self.messages.append(message)
@@ -183,8 +187,9 @@ def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
         suite.run_configuration(cfg, ctx)
     config, data = suite.planner_config(cfg)
     assert suite.checkpoint_path(ctx.cache_dir, config, data, (0, 1)).exists()
-    ctx2 = FakeContext(tmp_path / "out", tmp_path / "cache")
+    ctx2 = FakeContext(tmp_path / "out", tmp_path / "cache", segment={"started": "later", "git_commit": "d"})
     result = suite.run_configuration(cfg, ctx2)
+    assert result.extras["training_segments"] == [{**ctx.segment, "epochs": [1, 1]}, {**ctx2.segment, "epochs": [2, 2]}]
     assert any(m.startswith("resumed from") and m.endswith("after epoch 1") for m in ctx2.messages), ctx2.messages
     assert [m.split(":")[0] for m in ctx2.messages if m.startswith("epoch")] == ["epoch 2/2"]
     assert not suite.checkpoint_path(ctx.cache_dir, config, data, (0, 1)).exists()

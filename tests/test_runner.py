@@ -93,6 +93,14 @@ def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
     resumed = json.loads((d / "results.json").read_text())
     fresh = _run(suite_file, tmp_path / "fresh")
     assert [r["metrics"] for r in resumed["records"]] == [r["metrics"] for r in fresh["records"]]
+    # the provenance names both invocations and what each ran
+    first, second = resumed["provenance"]["segments"]
+    assert first["configurations"] == ["sgd/easy/a", "sgd/hard/a"]
+    assert second["configurations"] == ["momentum/easy/a", "momentum/hard/a"]
+    assert second["started"] == resumed["provenance"]["started"] and first["started"] <= second["started"]
+    assert all(s["git_commit"] == resumed["provenance"]["git_commit"] and "cpu" in s for s in (first, second))
+    assert [s["configurations"] for s in fresh["provenance"]["segments"]] == [first["configurations"]
+                                                                              + second["configurations"]]
 
 
 def test_a_stalled_configuration_stops_the_sweep_with_one_line_and_resumes(suite_file, tmp_path):

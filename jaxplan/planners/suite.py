@@ -60,6 +60,7 @@ from envs import datasets
 from envs.maze import embodied_expert_trajectory, expert_trajectory
 from envs.navigation import FULLY_OBSERVABLE, MODES
 from envs.visibility import VISIBILITY_RULES
+from jaxplan.code_digest import KERNEL_MODULES, NATIVE_SOURCES, source_digest
 from jaxplan.errors import ConfigError
 from jaxplan.planners import training as tr
 from jaxplan.planners.data import Samples, make_samples
@@ -75,6 +76,12 @@ LOSS_VARIANTS = {"standard": ("standard", ("lq", "lp", "la")), "reweighted": ("r
 VARIANTS = tuple(LOSS_VARIANTS)
 
 CHECKPOINT_VERSION = 2  # 2: VIN with the reference (PyTorch) initialisers and its q biases
+# The code a training state depends on (models, losses, samples, environment, data splits,
+# kernels, dataset generator): its digest is part of the checkpoint key (jaxplan.code_digest).
+TRAINING_MODULES = tuple(sorted(set((
+    "jaxplan.planners.suite", "jaxplan.planners.training", "jaxplan.planners.models", "jaxplan.planners.losses",
+    "jaxplan.planners.data", "jaxplan.planners.rollout", "envs.navigation", "envs.visibility", "envs.loop_rule",
+    "envs.bits", "envs.hashing") + KERNEL_MODULES + datasets.GENERATOR_MODULES)))
 DATA_OPTIONS = {"train_mazes": 4000, "val_mazes": 1000, "test_mazes": 1000, "curve_mazes": 0, "data_seed": 0,
                 "maze_cells": datasets.MAZE_CELLS, "min_moves": datasets.MIN_EXPERT_MOVES}
 CONFIG_OPTIONS = ("epochs", "batch_size", "batching", "hidden", "iterations", "learning_rate", "lr_schedule",
@@ -170,19 +177,23 @@ def checkpoint_path(cache_dir: Path, config: tr.PlannerConfig, data: Mapping[str
                     seed_batch: int | None = None) -> Path:
     key = json.dumps({"version": CHECKPOINT_VERSION, "config": dataclasses.asdict(config), "data": dict(data),
                       "seeds": list(seeds), "seed_batch": seed_batch or len(seeds),
-                      "datasets": datasets.FORMAT_VERSION}, sort_keys=True, default=str)
+                      "datasets": datasets.FORMAT_VERSION, "code": source_digest(TRAINING_MODULES, NATIVE_SOURCES)},
+                     sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
     return Path(cache_dir) / "checkpoints" / "planners" / f"{config.algorithm}-{config.setting}-{digest}.npz"
 
 
-def save_checkpoint(path: Path, state: tr.TrainState, history: list[dict[str, list[float]]]) -> None:
-    """The stacked state's leaves and the per-epoch history, written atomically."""
+def save_checkpoint(path: Path, state: tr.TrainState, history: list[dict[str, list[float]]],
+                    segments: Sequence[Mapping[str, Any]] = ()) -> None:
+    """The stacked state's leaves, the per-epoch history and the training segments (which
+    invocation ran which epochs: ``add_segment``), written atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, history=np.array(json.dumps(history)), **{f"leaf{i}": x for i, x in enumerate(leaves)})
+            np.savez(f, history=np.array(json.dumps(history)), segments=np.array(json.dumps(list(segments))),
+                     **{f"leaf{i}": x for i, x in enumerate(leaves)})
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -190,8 +201,10 @@ def save_checkpoint(path: Path, state: tr.TrainState, history: list[dict[str, li
         raise
 
 
-def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState, list[dict[str, list[float]]]] | None:
-    """The saved state (shaped like ``template``) and history, or None if absent/unusable."""
+def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState, list[dict[str, list[float]]],
+                                                                  list[dict[str, Any]]] | None:
+    """The saved state (shaped like ``template``), history and training segments, or None
+    if absent/unusable."""
     if not path.exists():
         return None
     try:
@@ -199,11 +212,21 @@ def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState,
             leaves, treedef = jax.tree_util.tree_flatten(template)
             loaded = [f[f"leaf{i}"] for i in range(len(leaves))]
             history = json.loads(str(f["history"]))
+            segments = json.loads(str(f["segments"]))
     except (OSError, ValueError, KeyError):
         return None
     if any(a.shape != np.shape(b) for a, b in zip(loaded, leaves)):
         return None
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in loaded]), history
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in loaded]), history, segments
+
+
+def add_segment(segments: list[dict[str, Any]], segment: Mapping[str, Any], epoch: int) -> list[dict[str, Any]]:
+    """``segments`` with 1-based ``epoch`` credited to the invocation ``segment``
+    (``jaxplan.runner.provenance.segment``): the last entry's epoch range grows when it is
+    the same invocation, else a new entry ``{**segment, "epochs": [epoch, epoch]}`` starts."""
+    if segments and {k: v for k, v in segments[-1].items() if k != "epochs"} == dict(segment):
+        return segments[:-1] + [{**segments[-1], "epochs": [segments[-1]["epochs"][0], epoch]}]
+    return segments + [{**segment, "epochs": [epoch, epoch]}]
 
 
 # ------------------------------------------------------------------------------ running
@@ -245,9 +268,10 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     state = map_seed_batches(init, raw_keys, width=width)
     ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds, width)
     history: list[dict[str, list[float]]] = []
+    segments: list[dict[str, Any]] = []
     restored = None if ctx.fresh else load_checkpoint(ckpt, state)
     if restored is not None:
-        state, history = restored
+        state, history, segments = restored
         ctx.progress(f"resumed from {ckpt.name} after epoch {len(history)}")
 
     epoch_fn = jax.vmap(lambda s, trs, vas, cl: tr.train_epoch(s, config, trs, vas, cl), in_axes=(0, None, None, None))
@@ -262,7 +286,8 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         m = jax.device_get(m)
         epoch_seconds.append(time.perf_counter() - t)
         history.append({k: np.asarray(getattr(m, k), np.float64).tolist() for k in ("train_loss", "val_loss", "val_accuracy", "curve_success")})
-        save_checkpoint(ckpt, state, history)
+        segments = add_segment(segments, getattr(ctx, "segment", {}), epoch + 1)
+        save_checkpoint(ckpt, state, history, segments)
         curve = np.nanmean(m.curve_success) if data["curve_mazes"] else None
         ctx.progress(f"epoch {epoch + 1}/{config.epochs}: val loss {np.mean(m.val_loss):.4f}, val accuracy "
                      f"{np.mean(m.val_accuracy):.3f}" + (f", success {curve:.3f}" if curve is not None else "")
@@ -321,6 +346,8 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         # How the test episodes ended, all seeds together (envs.navigation FAILURE_NAMES).
         "episode_ends": {name: int(np.sum(np.asarray(ev.failure) == i)) for i, name in enumerate(_failure_names())},
         "figure": _figure_data(config, test_levels, ev),
+        # Which invocation (commit, dirty flag, machine) trained which epochs, resumed ones included.
+        "training_segments": segments,
     }
     try:
         ckpt.unlink()

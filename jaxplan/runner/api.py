@@ -76,6 +76,7 @@ class RunContext(Protocol):
     out_dir: Any  # pathlib.Path of this suite's results folder
     cache_dir: Any  # pathlib.Path for datasets and checkpoints
     fresh: bool  # the run was asked to start over (--fresh): ignore saved mid-configuration checkpoints
+    segment: Mapping[str, Any]  # this invocation's summary (jaxplan.runner.provenance.segment), for checkpoints
 
     def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
                   seed_batch: int | None = None) -> SeedRun: ...

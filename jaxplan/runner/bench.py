@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -21,7 +21,7 @@ from jaxplan.errors import UserError
 from jaxplan.runner import report
 from jaxplan.runner import results as res
 from jaxplan.runner.api import Configuration, ConfigurationResult, SeedRun
-from jaxplan.runner.provenance import now, provenance
+from jaxplan.runner.provenance import now, provenance, segment
 from jaxplan.runner.report import generic_table  # noqa: F401 (suite modules extend it)
 from jaxplan.runner.seeds import run_seeds
 from jaxplan.runner.suites import Preset, Suite
@@ -56,6 +56,7 @@ class Context:
     cache_dir: Path
     log: Callable[[str], None]
     fresh: bool = False
+    segment: Mapping[str, Any] = field(default_factory=dict)
 
     def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
                   seed_batch: int | None = None) -> SeedRun:
@@ -110,6 +111,26 @@ def check_writable(out_dir: Path) -> None:
             raise UserError(f"cannot write {out_dir / name}: it exists and is not a file")
 
 
+def run_segments(configs: Sequence[Configuration], done: Mapping[str, Mapping[str, Any]],
+                 current: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The invocations that ran a result's configurations (``provenance.segment``, each with
+    the labels it ran), in the order of their first configuration; the invocation writing the
+    result is among them (with no labels when every configuration was resumed). Entries of
+    partial files from before segments were kept count as one segment with no details."""
+    out: list[tuple[dict[str, Any], list[str]]] = []
+    for cfg in configs:
+        seg = dict(done[cfg.label].get("segment") or {})
+        for known, labels in out:
+            if known == seg:
+                labels.append(cfg.label)
+                break
+        else:
+            out.append((seg, [cfg.label]))
+    if not any(known == dict(current) for known, _ in out):
+        out.append((dict(current), []))
+    return [{**seg, "configurations": labels} for seg, labels in out]
+
+
 def run_suite(
     suite: Suite,
     preset_name: str,
@@ -132,13 +153,14 @@ def run_suite(
     out_dir = output_dir(Path(out), suite, preset_name)
     check_writable(out_dir)
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    ctx = Context(out_dir=out_dir, cache_dir=cache, log=log, fresh=fresh)
+    prov = provenance(argv)
+    this_segment = segment(prov)
+    ctx = Context(out_dir=out_dir, cache_dir=cache, log=log, fresh=fresh, segment=this_segment)
     seeds_used = configs[0].seeds
     fp = res.fingerprint(preset_name, seeds_used)
     partial = res.PartialRun(out_dir, preset_name, fp, fresh=fresh)
     keys = {c.label: configuration_key(module, c) for c in configs}
     partial.keep_matching(keys)
-    prov = provenance(argv)
     t_start = time.perf_counter()
     n = len(configs)
     resumed = sum(1 for c in configs if c.label in partial.done)
@@ -163,6 +185,7 @@ def run_suite(
                 "wall_seconds": wall,
                 "extras": result.extras,
                 "key": keys[cfg.label],
+                "segment": this_segment,
             }
             partial.add(cfg.label, entry)
             log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
@@ -193,6 +216,7 @@ def run_suite(
         "run_seconds": run_total,
         "wall_seconds_this_invocation": time.perf_counter() - t_start,
         "configurations_resumed": resumed,
+        "segments": run_segments(configs, partial.done, this_segment),
     })
     doc = {"suite": suite.name, "preset": preset_name, "provenance": prov, "records": records, "extras": extras}
     # what `jaxplan report` renders again from results.json alone

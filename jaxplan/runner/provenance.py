@@ -103,3 +103,11 @@ def provenance(argv: list[str] | None = None) -> dict[str, Any]:
         "command": " ".join(argv if argv is not None else sys.argv),
         "started": now(),
     }
+
+
+def segment(prov: dict[str, Any]) -> dict[str, Any]:
+    """What identifies one invocation among those that built a result (its resumed
+    segments): when it started, the commit and dirty flag it ran, the machine, the command."""
+    dev = prov.get("device", {})
+    return {"started": prov.get("started"), "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"),
+            "cpu": dev.get("cpu"), "device_kind": dev.get("device_kind"), "command": prov.get("command")}
