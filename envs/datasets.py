@@ -381,14 +381,14 @@ def dataset_cache_path(cache_dir: str | os.PathLike | None = None, **params) -> 
 _FIELDS = ("walls", "target", "start", "poses", "actions", "lengths")
 
 
-def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = None) -> None:
-    """Write atomically: a temporary file in the same folder, then ``os.replace``."""
+def save_arrays(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta: dict | None = None) -> None:
+    """Named arrays and JSON metadata in one .npz, written atomically: a temporary file in
+    the same folder, then ``os.replace`` (the dataset caches of every maze kind)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            arrays = {name: np.asarray(getattr(dataset, name)) for name in _FIELDS}
             np.savez(f, meta=np.array(json.dumps(meta or {})), **arrays)
         os.replace(tmp, path)
     except BaseException:
@@ -397,12 +397,22 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = 
         raise
 
 
+def load_arrays(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
+    """Read a file written by ``save_arrays``: (arrays by name, metadata)."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {name: f[name] for name in f.files if name != "meta"}
+        meta = json.loads(str(f["meta"]))
+    return arrays, meta
+
+
+def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = None) -> None:
+    save_arrays(path, {name: np.asarray(getattr(dataset, name)) for name in _FIELDS}, meta)
+
+
 def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
     """Read a file written by ``save_dataset``: (dataset, metadata)."""
-    with np.load(path, allow_pickle=False) as f:
-        dataset = Dataset(**{name: f[name] for name in _FIELDS})
-        meta = json.loads(str(f["meta"]))
-    return dataset, meta
+    arrays, meta = load_arrays(path)
+    return Dataset(**{name: arrays[name] for name in _FIELDS}), meta
 
 
 def load_or_make_dataset(

@@ -123,6 +123,7 @@ register("MazePartial-v0", "envs.navigation:NavigationEnv", mode="partially-obse
 register("MazeEmbodied-v0", "envs.navigation:NavigationEnv", mode="embodied")
 register("Corridor-v0", "envs.corridor:Corridor", length=10)
 register("CartPole-v1", "envs.cartpole:CartPole")
+register("Maze3D-v0", "envs.maze3d:Maze3D", size=3)  # first-person 3D mazes (envs/maze3d.py)
 # Gymnasium's v5 MuJoCo locomotion tasks stepped with MJX (envs/mjx); make() passes
 # Gymnasium's constructor keywords (reset_noise_scale, ctrl_cost_weight, ...) through.
 for _task in ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Reacher", "Swimmer", "Walker2d"):
