@@ -28,6 +28,7 @@ import os
 import tempfile
 from functools import partial
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -372,10 +373,37 @@ def default_cache_dir() -> Path:
 def dataset_cache_path(cache_dir: str | os.PathLike | None = None, **params) -> Path:
     """The .npz file of a parameter set: a hash of the parameters, FORMAT_VERSION and the
     generating code's digest."""
-    key = json.dumps({"format_version": FORMAT_VERSION, "code": generator_digest(), **params}, sort_keys=True)
-    digest = hashlib.sha256(key.encode()).hexdigest()[:20]
     kind = "embodied" if params.get("embodied") else "grid"
-    return Path(cache_dir or default_cache_dir()) / f"maze_{kind}_{digest}.npz"
+    return cache_file(cache_dir, f"maze_{kind}", _cache_key(params))
+
+
+def _cache_key(params: dict) -> dict:
+    return {"format_version": FORMAT_VERSION, "code": generator_digest(), "params": params}
+
+
+def cache_file(cache_dir: str | os.PathLike | None, stem: str, key: dict) -> Path:
+    """``stem_HASH.npz`` under ``cache_dir`` (``default_cache_dir()`` unless given), HASH a
+    digest of ``key`` (JSON, sorted keys): the cache file of every maze kind's datasets."""
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    return Path(cache_dir or default_cache_dir()) / f"{stem}_{digest}.npz"
+
+
+def load_or_make_arrays(
+    path: Path, key: dict, make: Callable[[], tuple[dict[str, np.ndarray], dict]]
+) -> dict[str, np.ndarray]:
+    """The arrays cached at ``path`` when its metadata holds every entry of ``key``; otherwise
+    ``make()`` (arrays, statistics), saved there with ``key`` and the statistics as metadata.
+    An unreadable or foreign file is regenerated and overwritten."""
+    if path.exists():
+        try:
+            arrays, meta = load_arrays(path)
+            if all(meta.get(name) == value for name, value in key.items()):
+                return arrays
+        except Exception:  # noqa: BLE001
+            pass
+    arrays, stats = make()
+    save_arrays(path, arrays, {**key, "stats": stats})
+    return arrays
 
 
 _FIELDS = ("walls", "target", "start", "poses", "actions", "lengths")
@@ -405,8 +433,12 @@ def load_arrays(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
+def _arrays(dataset: Dataset) -> dict[str, np.ndarray]:
+    return {name: np.asarray(getattr(dataset, name)) for name in _FIELDS}
+
+
 def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = None) -> None:
-    save_arrays(path, {name: np.asarray(getattr(dataset, name)) for name in _FIELDS}, meta)
+    save_arrays(path, _arrays(dataset), meta)
 
 
 def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
@@ -439,19 +471,10 @@ def load_or_make_dataset(
         height_cells=int(height_cells), width_cells=int(width_cells),
         min_moves=int(min_moves), max_len=int(max_len),
     )
-    path = dataset_cache_path(cache_dir, **params)
-    if path.exists():
-        try:
-            dataset, meta = load_dataset(path)
-            if (meta.get("params") == params and meta.get("format_version") == FORMAT_VERSION
-                    and meta.get("code") == generator_digest()):
-                return dataset
-        except Exception:  # noqa: BLE001
-            pass  # unreadable or foreign file: regenerate and overwrite
-    dataset = make_dataset(**params, batch_size=batch_size)
-    meta = dict(
-        format_version=FORMAT_VERSION, code=generator_digest(), params=params,
-        stats=dataset_statistics(dataset, embodied)
-    )
-    save_dataset(dataset, path, meta)
-    return dataset
+
+    def make() -> tuple[dict[str, np.ndarray], dict]:
+        dataset = make_dataset(**params, batch_size=batch_size)
+        return _arrays(dataset), dataset_statistics(dataset, embodied)
+
+    arrays = load_or_make_arrays(dataset_cache_path(cache_dir, **params), _cache_key(params), make)
+    return Dataset(**{name: arrays[name] for name in _FIELDS})

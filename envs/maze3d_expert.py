@@ -32,8 +32,6 @@ every parameter that changes it.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from functools import partial
 from pathlib import Path
 from typing import Any, Optional
@@ -43,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.datasets import default_cache_dir, load_arrays, save_arrays
+from envs.datasets import cache_file, load_arrays, load_or_make_arrays, save_arrays
 from envs.maze3d import BACKWARD, DONE, FORWARD, TURN_LEFT, TURN_RIGHT, Maze3D, Maze3DParams, Maze3DState, move, params_for_size
 from envs.maze3d_lattice import (
     DEFAULT_NEAR_COST,
@@ -262,46 +260,51 @@ def generator_digest() -> str:
 
 
 def dataset_cache_path(cache_dir=None, **key_params) -> Path:
-    key = json.dumps({"format_version": FORMAT_VERSION, "code": generator_digest(), **key_params}, sort_keys=True)
-    digest = hashlib.sha256(key.encode()).hexdigest()[:20]
+    """The .npz file of a parameter set (``_cache_params``), named by maze size."""
     size = key_params.get("size", "x")
-    return Path(cache_dir or default_cache_dir()) / f"maze3d_{size}x{size}_{digest}.npz"
+    return cache_file(cache_dir, f"maze3d_{size}x{size}", _cache_key(key_params))
+
+
+def _cache_key(key_params: dict) -> dict:
+    return {"format_version": FORMAT_VERSION, "code": generator_digest(), "params": key_params}
+
+
+def _arrays(dataset: Maze3DDataset) -> dict[str, np.ndarray]:
+    """The stored fields; frames only where kept."""
+    return {k: np.asarray(getattr(dataset, k)) for k in _ARRAYS if getattr(dataset, k) is not None}
 
 
 def save_dataset(dataset: Maze3DDataset, path, meta: Optional[dict] = None) -> None:
     """Write atomically (``envs.datasets.save_arrays``); frames only where kept."""
-    save_arrays(path, {k: np.asarray(getattr(dataset, k)) for k in _ARRAYS if getattr(dataset, k) is not None}, meta)
+    save_arrays(path, _arrays(dataset), meta)
+
+
+def _from_arrays(arrays: dict[str, np.ndarray]) -> Maze3DDataset:
+    return Maze3DDataset(**{k: arrays[k] for k in _ARRAYS if k in arrays})
 
 
 def load_dataset(path) -> tuple[Maze3DDataset, dict]:
     arrays, meta = load_arrays(path)
-    return Maze3DDataset(**{k: arrays[k] for k in _ARRAYS if k in arrays}), meta
+    return _from_arrays(arrays), meta
 
 
 def load_or_make_dataset(seed: int, num_trajectories: int, size: int = 3, frames: bool = False,
                          max_len: Optional[int] = None, near_margin: float = DEFAULT_NEAR_MARGIN,
                          near_cost: float = DEFAULT_NEAR_COST, cache_dir=None,
                          batch_size: int = DEFAULT_BATCH_SIZE, **param_overrides: Any) -> Maze3DDataset:
-    """``make_dataset`` with an on-disk cache (``envs.datasets.default_cache_dir()`` unless
-    given), keyed by ``_cache_params`` (not ``batch_size``), ``FORMAT_VERSION`` and
-    ``generator_digest()``. The
-    thesis' training sets: ``load_or_make_dataset(0, 1000, size=3)`` and ``size=8``."""
+    """``make_dataset`` with an on-disk cache (``envs.datasets.load_or_make_arrays``; the
+    folder is ``envs.datasets.default_cache_dir()`` unless given), keyed by ``_cache_params``
+    (not ``batch_size``), ``FORMAT_VERSION`` and ``generator_digest()``. The thesis' training
+    sets: ``load_or_make_dataset(0, 1000, size=3)`` and ``size=8``."""
     key_params = _cache_params(seed, num_trajectories, size, frames, max_len, near_margin, near_cost, param_overrides)
-    path = dataset_cache_path(cache_dir, **key_params)
-    if path.exists():
-        try:
-            dataset, meta = load_dataset(path)
-            if (meta.get("params") == key_params and meta.get("format_version") == FORMAT_VERSION
-                    and meta.get("code") == generator_digest()):
-                return dataset
-        except Exception:  # noqa: BLE001
-            pass  # unreadable or foreign file: regenerate and overwrite
-    dataset = make_dataset(seed, num_trajectories, size, frames, max_len, near_margin, near_cost,
-                           batch_size, **param_overrides)
-    meta = dict(format_version=FORMAT_VERSION, code=generator_digest(), params=key_params,
-                stats=dataset_statistics(dataset))
-    save_dataset(dataset, path, meta)
-    return dataset
+
+    def make() -> tuple[dict[str, np.ndarray], dict]:
+        dataset = make_dataset(seed, num_trajectories, size, frames, max_len, near_margin, near_cost,
+                               batch_size, **param_overrides)
+        return _arrays(dataset), dataset_statistics(dataset)
+
+    arrays = load_or_make_arrays(dataset_cache_path(cache_dir, **key_params), _cache_key(key_params), make)
+    return _from_arrays(arrays)
 
 
 __all__ = [
