@@ -34,9 +34,11 @@ is occluded exactly.
 
 Shading (so that places look different): every wall face (cell and side) takes a colour
 from ``WALL_PALETTE`` by a hash of its grid position, with a procedural pattern in wall
-coordinates (vertical panels along the face, a band and a baseboard in height); the floor of every grid cell takes a
-tint from ``FLOOR_PALETTE`` with a checker of ``FLOOR_TILE`` tiles; x- and y-facing faces
-are lit differently; brightness falls off with depth. All of it is elementwise ``jnp``
+coordinates (vertical panels along the face, a band and a baseboard in height); the floor is
+one colour with a checker of ``FLOOR_TILE`` tiles (a per-pixel palette lookup, as the
+walls' per-column one, is a gather per pixel, the slowest part of the image; the walls
+already tell places apart); x- and y-facing faces are lit differently; brightness falls
+off with depth. All of it is elementwise ``jnp``
 (static shapes; the walk is a ``lax.fori_loop``), jit- and vmap-friendly.
 """
 
@@ -57,13 +59,7 @@ WALL_PALETTE = np.array(
     ],
     np.float32,
 )
-FLOOR_PALETTE = np.array(
-    [
-        [0.55, 0.50, 0.45], [0.45, 0.50, 0.55], [0.50, 0.55, 0.45], [0.58, 0.48, 0.52],
-        [0.48, 0.55, 0.55], [0.55, 0.55, 0.42],
-    ],
-    np.float32,
-)
+FLOOR_RGB = np.array([0.55, 0.52, 0.48], np.float32)
 CEILING_RGB = np.array([0.82, 0.82, 0.86], np.float32)
 BOX_RGB = np.array([0.85, 0.10, 0.10], np.float32)  # MiniWorld's goal: a red box
 PANEL_WIDTH = 0.75  # walls are vertical panels of alternating brightness ...
@@ -88,6 +84,12 @@ def camera_coordinates(width: int, height: int, fov_y) -> tuple[jax.Array, jax.A
     x = (jnp.arange(width, dtype=jnp.float32) + 0.5 - width / 2.0) / f
     y = (height / 2.0 - jnp.arange(height, dtype=jnp.float32) - 0.5) / f
     return x, y
+
+
+def _parity(q: jax.Array) -> jax.Array:
+    """q mod 2 for integer-valued floats, as q - 2 floor(q / 2) (exact; a float remainder
+    lowers to a slower sequence)."""
+    return q - 2.0 * jnp.floor(q / 2.0)
 
 
 def _hash(a: jax.Array) -> jax.Array:
@@ -204,7 +206,7 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     face_id = _hash((hit["ky"] * n + hit["kx"]) * 4 + face)
     wall_rgb = jnp.asarray(WALL_PALETTE)[(face_id % WALL_PALETTE.shape[0]).astype(jnp.int32)]  # (W, 3)
     along = jnp.where(hit["side"] == 0, py + t_wall * dy, px + t_wall * dx)  # (W,) position on the face
-    panel = jnp.where(jnp.floor(along / PANEL_WIDTH) % 2 == 0, 1.0, PANEL_CONTRAST)  # (W,)
+    panel = jnp.where(_parity(jnp.floor(along / PANEL_WIDTH)) == 0, 1.0, PANEL_CONTRAST)  # (W,)
     face_light = jnp.where(hit["side"] == 0, X_FACE_LIGHT, Y_FACE_LIGHT)  # (W,)
     band = jnp.where((height >= STRIPE[0]) & (height <= STRIPE[1]), STRIPE[2], 1.0)
     band = jnp.where(height < BASEBOARD[0], BASEBOARD[1], band)
@@ -212,10 +214,7 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
 
     fx = px + t_plane[:, None] * dx[None, :]  # floor / ceiling point of each pixel
     fy = py + t_plane[:, None] * dy[None, :]
-    rooms = (n - 1) // 2
-    cell = interval_index(fy, rooms, s, g) * n + interval_index(fx, rooms, s, g)
-    floor_rgb = jnp.asarray(FLOOR_PALETTE)[(_hash(cell) % FLOOR_PALETTE.shape[0]).astype(jnp.int32)]  # (H, W, 3)
-    checker = (jnp.floor(fx / FLOOR_TILE) + jnp.floor(fy / FLOOR_TILE)) % 2
+    checker = _parity(jnp.floor(fx / FLOOR_TILE) + jnp.floor(fy / FLOOR_TILE))
     floor_shade = 0.86 + 0.14 * checker
 
     box_side = jnp.where(bxn > byn, X_FACE_LIGHT, Y_FACE_LIGHT)  # (W,) lit like the walls
@@ -224,7 +223,7 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     fog = FOG_FLOOR + (1.0 - FOG_FLOOR) * jnp.exp(-depth / FOG_DISTANCE)
     channels = []
     for c in range(3):
-        plane = jnp.where(down[:, None], floor_rgb[..., c] * floor_shade, CEILING_RGB[c])
+        plane = jnp.where(down[:, None], FLOOR_RGB[c] * floor_shade, CEILING_RGB[c])
         colour = jnp.where(sees_wall, wall_rgb[None, :, c] * wall_shade, plane)
         colour = jnp.where(sees_box, BOX_RGB[c] * box_shade, colour)
         channels.append(colour * fog)
