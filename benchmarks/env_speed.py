@@ -23,10 +23,22 @@ of random actions, resetting at episode ends, for ``gym_steps`` steps:
 ``gymnasium_steps_per_second`` and ``ratio_to_gymnasium`` (ours / Gymnasium). Only our
 environment runs in the jitted program; Gymnasium's loop is timed after it on the same
 machine.
+
+The 3D maze settings (``maze3d-<rooms>``: ``Maze3D-v0``, one RGB-D frame a step) are
+measured beside MiniWorld's own maze in the same way, when MiniWorld is installed
+(``pip install -r benchmarks/requirements-miniworld.txt``; it renders with OpenGL, here
+headless through pyglet's EGL): ``MiniWorld-MazeS3Fast-v0`` (MiniWorld's 0.7 m and 45
+degree steps, as Maze3D-v0's) with the same rooms and image size, one environment in a
+Python loop of random actions for ``miniworld_steps`` steps, each step's RGB observation
+and its depth render (``render_depth``) making one RGB-D frame:
+``miniworld_frames_per_second`` and ``ratio_to_miniworld`` (ours / MiniWorld). Where
+MiniWorld cannot run, the record's note says why.
 """
 
 from __future__ import annotations
 
+import functools
+import time
 from typing import Any
 
 import jax
@@ -44,6 +56,9 @@ ENVIRONMENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "maze-embodied": ("MazeEmbodied-v0", {}),
     "corridor-10": ("Corridor-v0", {"length": 10}),
     "cartpole": ("CartPole-v1", {}),
+    # First-person 3D mazes: one step renders one 80 x 60 RGB-D frame, so steps/s is frames/s.
+    "maze3d-3": ("Maze3D-v0", {"size": 3}),
+    "maze3d-8": ("Maze3D-v0", {"size": 8}),
 }
 MJX_TASKS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Reacher", "Swimmer", "Walker2d")
 # The MuJoCo tasks under each physics backend (envs/mjx: "mjx-<task>" MJX, "c-<task>" C MuJoCo).
@@ -125,8 +140,6 @@ def make_rollout(env: Any, params: Any, batch: int, steps: int, consume_obs: boo
 
 def gymnasium_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
     """Steps/s of Gymnasium's own ``env_id`` (C MuJoCo) in a Python loop of random actions."""
-    import time
-
     import gymnasium
 
     env = gymnasium.make(env_id)
@@ -135,6 +148,36 @@ def gymnasium_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
     start = time.perf_counter()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    seconds = time.perf_counter() - start
+    env.close()
+    return steps / seconds
+
+
+@functools.lru_cache(maxsize=None)
+def miniworld_frames_per_second(rooms: int, width: int, height: int, max_steps: int, steps: int,
+                                seed: int = 0) -> float | str:
+    """RGB-D frames/s of MiniWorld's maze (module docstring), or why it cannot run. Measured
+    once per process and maze: every batch size of a setting is compared with the same run."""
+    try:
+        import pyglet
+
+        pyglet.options["headless"] = True  # EGL: no X display needed
+        import gymnasium
+        import miniworld  # noqa: F401  (registers the MiniWorld-* ids)
+
+        env = gymnasium.make("MiniWorld-MazeS3Fast-v0", num_rows=rooms, num_cols=rooms, obs_width=width,
+                             obs_height=height, max_episode_steps=max_steps)
+        env.reset(seed=seed)
+    except Exception as e:  # noqa: BLE001  (not installed, no OpenGL, ...)
+        return (f"MiniWorld not measured ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                "pip install -r benchmarks/requirements-miniworld.txt")
+    env.action_space.seed(seed)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        env.unwrapped.render_depth()
         if terminated or truncated:
             env.reset()
     seconds = time.perf_counter() - start
@@ -187,7 +230,19 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         gym_sps = gymnasium_steps_per_second(name, gym_steps)
         for m in metrics:
             m.update(gymnasium_steps_per_second=gym_sps, ratio_to_gymnasium=sps / gym_sps)
-    return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds)
+    extras = {}
+    if name == "Maze3D-v0":
+        mw_steps = int(options.get("miniworld_steps", 500))
+        if mw_steps < 1:
+            raise ConfigError(f"env-speed options: miniworld_steps must be >= 1, got {mw_steps}")
+        mw = miniworld_frames_per_second(params.rooms, params.width, params.height, params.max_steps, mw_steps)
+        if isinstance(mw, str):
+            ctx.progress(mw)
+            extras["note"] = mw
+        else:
+            for m in metrics:
+                m.update(miniworld_frames_per_second=mw, ratio_to_miniworld=sps / mw)
+    return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds, extras=extras)
 
 
 def _si(x: float) -> str:
@@ -249,4 +304,21 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_gymnasium']:.2f}"
                       for b in batches]
             lines.append(f"| {s} | {gym:.0f} | " + " | ".join(ratios) + " |")
+    mazes = [s for s in settings if any("miniworld_frames_per_second" in cell[(s, b)]["metrics"]
+                                        for b in batches if (s, b) in cell)]
+    if mazes:
+        lines += [
+            "",
+            "Against MiniWorld's maze (OpenGL, one environment in a Python loop), same rooms and image",
+            "size, same machine, same run: our RGB-D frames/s of the whole batch / MiniWorld's.",
+            "",
+            "| maze | MiniWorld frames/s | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
+            "|---|---|" + "---|" * len(batches),
+        ]
+        for s in mazes:
+            rows = [cell[(s, b)] for b in batches if (s, b) in cell]
+            mw = rows[0]["metrics"]["miniworld_frames_per_second"]
+            ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_miniworld']:.1f}"
+                      for b in batches]
+            lines.append(f"| {s} | {mw:.0f} | " + " | ".join(ratios) + " |")
     return "\n".join(lines) + "\n"

@@ -86,3 +86,35 @@ def test_random_policy_draws_are_uniform_and_keys_distinct() -> None:
     assert box_actions.shape == (4, 6, 3)
     flat = np.asarray(box_actions).reshape(-1, 3)
     assert np.all(np.abs(flat) <= 1.0) and len(np.unique(flat[:, 0])) == 24
+
+
+def test_miniworld_that_cannot_run_is_a_note_not_a_number(monkeypatch) -> None:
+    """Without MiniWorld (as on CI) the comparison says why and how to install it; the
+    frames/s of our maze are still measured."""
+    import sys
+
+    from benchmarks import env_speed
+
+    monkeypatch.setitem(sys.modules, "miniworld", None)  # import miniworld raises ImportError
+    env_speed.miniworld_frames_per_second.cache_clear()
+    try:
+        out = env_speed.miniworld_frames_per_second(3, 80, 60, 300, 10)
+    finally:
+        env_speed.miniworld_frames_per_second.cache_clear()
+    assert isinstance(out, str) and "requirements-miniworld.txt" in out and "ModuleNotFoundError" in out
+
+
+def test_table_compares_with_miniworld_where_measured() -> None:
+    from benchmarks import env_speed
+
+    class Suite:
+        description = "d"
+
+    records = [
+        {"setting": "maze3d-3", "variant": f"batch-{b}", "compile_seconds": 1.0,
+         "metrics": {"steps_per_second": 100.0 * b, "miniworld_frames_per_second": 200.0,
+                     "ratio_to_miniworld": 100.0 * b / 200.0}}
+        for b in (1, 64)
+    ]
+    table = env_speed.format_table(records, Suite(), "maze3d")
+    assert "| maze3d-3 | 200 | 0.5 | 32.0 |" in table
