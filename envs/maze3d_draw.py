@@ -73,4 +73,44 @@ def render_side_by_side(state, params, scale: float = 24.0) -> np.ndarray:
     return np.concatenate([left, gap, right], axis=1)
 
 
-__all__ = ["render_side_by_side", "top_down"]
+def save_picture(path, size: int = 3, seed: int = 0, steps: int = 0, scale: float = 24.0) -> np.ndarray:
+    """Write ``Maze3D.render`` of one state as a PNG: the reset of ``key(seed)`` in a maze of
+    ``size`` x ``size`` rooms, then ``steps`` steps of the lattice expert (the README's
+    picture: ``python -m envs.maze3d_draw docs/maze3d.png --steps 8``)."""
+    import jax
+
+    from envs.maze3d import Maze3D
+    from envs.maze3d_expert import expert_rollout
+    from envs.maze3d_lattice import planning_grid
+
+    env = Maze3D(size=size, render_scale=scale)
+    params = env.default_params
+    key = jax.random.key(seed)
+    _, state = env.reset(key, params)
+    if steps:
+        # poses[t] is the pose before action t: poses[steps] is the pose after ``steps`` actions
+        rollout, _ = expert_rollout(jax.random.fold_in(key, 1), state, planning_grid(params), params, steps + 1)
+        state = state.replace(pose=rollout.poses[min(steps, int(rollout.length) - 1)])
+    image = env.render(state, params)
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    return image
+
+
+def main(argv=None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m envs.maze3d_draw", description=save_picture.__doc__)
+    parser.add_argument("path")
+    parser.add_argument("--size", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=0)
+    args = parser.parse_args(argv)
+    save_picture(args.path, args.size, args.seed, args.steps)
+
+
+if __name__ == "__main__":
+    main()
+
+
+__all__ = ["render_side_by_side", "save_picture", "top_down"]
