@@ -15,7 +15,7 @@ PACKAGES = (
     "opencv-python-headless", "jaxplan",
 )
 # baselines' optional environments (benchmarks/requirements-*.txt): recorded when installed
-OPTIONAL_PACKAGES = ("torch", "stable-baselines3", "sb3-contrib")
+OPTIONAL_PACKAGES = ("torch", "stable-baselines3", "sb3-contrib", "miniworld", "pyglet")
 REPO = Path(__file__).resolve().parents[2]
 
 
