@@ -43,10 +43,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--fresh", action="store_true", help="start over: ignore a partial earlier run and its training checkpoints instead of resuming")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset option (TOML value; KEY may be TABLE.KEY for an option sub-table), e.g. --set epochs=3")
+    b.add_argument("--tensorboard", default=None, metavar="DIR", help="also write the learning curves as TensorBoard event files under DIR")
     r = sub.add_parser("report", help="rewrite a results folder's table.md and figures from its results.json, "
                        "or compare two results of one suite")
     r.add_argument("results", nargs="+", metavar="RESULTS", help="results folder or results.json (one, or two to compare)")
     r.add_argument("--suite", default=None, help="suite .toml file, for a suite that is not in benchmarks/")
+    r.add_argument("--tensorboard", default=None, metavar="DIR", help="also write the learning curves as TensorBoard event files under DIR")
     return p
 
 
@@ -124,15 +126,30 @@ def cmd_bench(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
+    if args.tensorboard is not None:
+        from jaxplan.runner.tensorboard import check_log_dir
+
+        check_log_dir(args.tensorboard)
 
     from jaxplan.runner.bench import run_suite
     from jaxplan.runner.seeds import init_distributed
 
     init_distributed()
     for s, preset in jobs:
-        run_suite(s, preset, out, seeds=seeds, fresh=args.fresh,
-                  cache_dir=Path(args.cache) if args.cache else None, argv=["jaxplan", *sys.argv[1:]])
+        folder = run_suite(s, preset, out, seeds=seeds, fresh=args.fresh,
+                           cache_dir=Path(args.cache) if args.cache else None, argv=["jaxplan", *sys.argv[1:]])
+        if args.tensorboard is not None:
+            _tensorboard(folder, s, args.tensorboard)
     return 0
+
+
+def _tensorboard(folder: Path, suite, log_dir: str) -> None:
+    from jaxplan.runner import report
+    from jaxplan.runner.tensorboard import write_tensorboard
+
+    runs, scalars = write_tensorboard(report.load_results(folder), suite, log_dir)
+    print(f"wrote {scalars} curve points of {runs} runs as TensorBoard events under {log_dir}"
+          if runs else f"no learning curves in {folder} to write under {log_dir}")
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -141,9 +158,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     if len(args.results) > 2:
         raise UserError(f"report takes one results folder, or two to compare; got {len(args.results)}")
     docs = [report.load_results(p) for p in args.results]  # every input checked before anything is written
+    if args.tensorboard is not None:
+        from jaxplan.runner.tensorboard import check_log_dir
+
+        if len(docs) != 1:
+            raise UserError("--tensorboard takes one results folder")
+        check_log_dir(args.tensorboard)
     if len(docs) == 1:
         path = report.report(args.results[0], args.suite)
         print(f"wrote {path} and the figures beside it")
+        if args.tensorboard is not None:
+            _tensorboard(Path(docs[0]["_path"]).parent, report.suite_of(docs[0], args.suite), args.tensorboard)
         stale = report.stale_files(docs[0], report.suite_of(docs[0], args.suite))
         commit = str(docs[0].get("provenance", {}).get("git_commit", "?"))[:12]
         if stale is None:

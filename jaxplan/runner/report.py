@@ -19,7 +19,7 @@ import io
 import json
 import math
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -275,25 +275,31 @@ CURVES_FILE = "curves.csv"
 CURVE_COLUMNS = ("suite", "algorithm", "setting", "variant", "seed", "step", "metric", "value")
 
 
-def curves_csv(doc: Mapping[str, Any], suite: Any) -> str | None:
-    """The learning curves of a run in long format (``CURVE_COLUMNS``), from the suite
+def curve_records(doc: Mapping[str, Any], suite: Any) -> Iterator[tuple]:
+    """The learning curves of a run, one ``CURVE_COLUMNS`` tuple per point, from the suite
     module's ``curve_rows(extras of one configuration, its seeds) -> (seed, step, metric,
-    value) rows``; None for a suite without curves."""
+    value) rows``; nothing for a suite without curves."""
     rows_of = getattr(suite.module, "curve_rows", None)
     if not callable(rows_of):
-        return None
+        return
     seeds: dict[str, list[int]] = {}
     for r in doc["records"]:
         seeds.setdefault(f"{r['algorithm']}/{r['setting']}/{r['variant']}", []).append(r["seed"])
+    for label, extra in (doc.get("extras") or {}).items():
+        algorithm, setting, variant = label.split("/")
+        for seed, step, metric, value in rows_of(extra, seeds.get(label, [])):
+            yield doc["suite"], algorithm, setting, variant, seed, step, metric, value
+
+
+def curves_csv(doc: Mapping[str, Any], suite: Any) -> str | None:
+    """``curve_records`` as CSV (header ``CURVE_COLUMNS``); None for a run without curves."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CURVE_COLUMNS)
     rows = 0
-    for label, extra in (doc.get("extras") or {}).items():
-        algorithm, setting, variant = label.split("/")
-        for seed, step, metric, value in rows_of(extra, seeds.get(label, [])):
-            w.writerow([doc["suite"], algorithm, setting, variant, seed, step, metric, value])
-            rows += 1
+    for row in curve_records(doc, suite):
+        w.writerow(row)
+        rows += 1
     return buf.getvalue() if rows else None
 
 
