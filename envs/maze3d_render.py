@@ -69,7 +69,7 @@ BASEBOARD = (0.15, 0.55)  # ... and a dark baseboard (height, brightness): coars
 # that survive 80 x 60 pixels and give perspective cues.
 FLOOR_TILE = 0.5
 X_FACE_LIGHT, Y_FACE_LIGHT = 1.0, 0.78  # faces whose normal is along x / y
-FOG_DISTANCE = 10.0  # brightness = FOG_FLOOR + (1 - FOG_FLOOR) exp(-depth / FOG_DISTANCE)
+FOG_DISTANCE = 10.0  # brightness falls with depth (_fog)
 FOG_FLOOR = 0.45
 
 
@@ -84,6 +84,11 @@ def camera_coordinates(width: int, height: int, fov_y) -> tuple[jax.Array, jax.A
     x = (jnp.arange(width, dtype=jnp.float32) + 0.5 - width / 2.0) / f
     y = (height / 2.0 - jnp.arange(height, dtype=jnp.float32) - 0.5) / f
     return x, y
+
+
+def _fog(depth: jax.Array) -> jax.Array:
+    """FOG_FLOOR + (1 - FOG_FLOOR) exp(-depth / FOG_DISTANCE): brightness, falling with depth."""
+    return FOG_FLOOR + (1.0 - FOG_FLOOR) * jnp.exp(-depth / FOG_DISTANCE)
 
 
 def _parity(q: jax.Array) -> jax.Array:
@@ -210,7 +215,6 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     face_light = jnp.where(hit["side"] == 0, X_FACE_LIGHT, Y_FACE_LIGHT)  # (W,)
     band = jnp.where((height >= STRIPE[0]) & (height <= STRIPE[1]), STRIPE[2], 1.0)
     band = jnp.where(height < BASEBOARD[0], BASEBOARD[1], band)
-    wall_shade = band * (panel * face_light)[None, :]  # (H, W)
 
     fx = px + t_plane[:, None] * dx[None, :]  # floor / ceiling point of each pixel
     fy = py + t_plane[:, None] * dy[None, :]
@@ -220,13 +224,18 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     box_side = jnp.where(bxn > byn, X_FACE_LIGHT, Y_FACE_LIGHT)  # (W,) lit like the walls
     box_shade = jnp.where(bzn[:, None] > col_near[None, :], 1.15, box_side[None, :])  # top is brightest
 
-    fog = FOG_FLOOR + (1.0 - FOG_FLOOR) * jnp.exp(-depth / FOG_DISTANCE)
+    # Fog by depth: a wall pixel's depth is its column's, a floor or ceiling pixel's its
+    # row's, so their fog is computed per column and per row; a box pixel's depth is
+    # max(col_near, bzn) and fog falls with depth, so its fog is the min of the two.
+    fog_wall, fog_plane = _fog(t_wall), _fog(t_plane)  # (W,), (H,)
+    fog_box = jnp.minimum(_fog(col_near)[None, :], _fog(bzn)[:, None])
+    wall_column = panel * face_light * fog_wall  # (W,)
     channels = []
     for c in range(3):
-        plane = jnp.where(down[:, None], FLOOR_RGB[c] * floor_shade, CEILING_RGB[c])
-        colour = jnp.where(sees_wall, wall_rgb[None, :, c] * wall_shade, plane)
-        colour = jnp.where(sees_box, BOX_RGB[c] * box_shade, colour)
-        channels.append(colour * fog)
+        plane = jnp.where(down[:, None], (FLOOR_RGB[c] * fog_plane)[:, None] * floor_shade,
+                          (CEILING_RGB[c] * fog_plane)[:, None])
+        colour = jnp.where(sees_wall, band * (wall_rgb[:, c] * wall_column)[None, :], plane)
+        channels.append(jnp.where(sees_box, BOX_RGB[c] * box_shade * fog_box, colour))
     rgb = jnp.stack(channels, axis=-1)
     rgb = jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
     return rgb, depth.astype(jnp.float32)
