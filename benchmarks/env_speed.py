@@ -286,39 +286,27 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         ]
         lines += grid(lambda r: _si(r["metrics"]["steps_per_second_obs_dropped"])
                       if "steps_per_second_obs_dropped" in r["metrics"] else None)
-    mujoco = [s for s in settings if any("gymnasium_steps_per_second" in cell[(s, b)]["metrics"]
-                                         for b in batches if (s, b) in cell)]
-    if mujoco:
-        lines += [
-            "",
-            "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
-            "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",
-            "of one environment in a Python loop.",
-            "",
-            "| task | Gymnasium steps/s | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
-            "|---|---|" + "---|" * len(batches),
-        ]
-        for s in mujoco:
-            rows = [cell[(s, b)] for b in batches if (s, b) in cell]
-            gym = rows[0]["metrics"]["gymnasium_steps_per_second"] if rows else float("nan")
-            ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_gymnasium']:.2f}"
-                      for b in batches]
-            lines.append(f"| {s} | {gym:.0f} | " + " | ".join(ratios) + " |")
-    mazes = [s for s in settings if any("miniworld_frames_per_second" in cell[(s, b)]["metrics"]
-                                        for b in batches if (s, b) in cell)]
-    if mazes:
-        lines += [
-            "",
-            "Against MiniWorld's maze (OpenGL, one environment in a Python loop), same rooms and image",
-            "size, same machine, same run: our RGB-D frames/s of the whole batch / MiniWorld's.",
-            "",
-            "| maze | MiniWorld frames/s | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
-            "|---|---|" + "---|" * len(batches),
-        ]
-        for s in mazes:
-            rows = [cell[(s, b)] for b in batches if (s, b) in cell]
-            mw = rows[0]["metrics"]["miniworld_frames_per_second"]
-            ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics']['ratio_to_miniworld']:.1f}"
-                      for b in batches]
-            lines.append(f"| {s} | {mw:.0f} | " + " | ".join(ratios) + " |")
+    def against(reference: str, ratio: str, digits: int, caption: list[str], header: str) -> list[str]:
+        """The settings measured beside a reference implementation: its figure (the same for
+        every batch of a setting) and our batch's ratio to it, per batch size."""
+        measured = [s for s in settings if any(reference in cell[(s, b)]["metrics"] for b in batches if (s, b) in cell)]
+        if not measured:
+            return []
+        rows = ["", *caption, "", f"| {header} | " + " | ".join(f"ratio at batch {b}" for b in batches) + " |",
+                "|---|---|" + "---|" * len(batches)]
+        for s in measured:
+            first = next(cell[(s, b)] for b in batches if (s, b) in cell)
+            ratios = ["-" if (s, b) not in cell else f"{cell[(s, b)]['metrics'][ratio]:.{digits}f}" for b in batches]
+            rows.append(f"| {s} | {first['metrics'][reference]:.0f} | " + " | ".join(ratios) + " |")
+        return rows
+
+    lines += against("gymnasium_steps_per_second", "ratio_to_gymnasium", 2, [
+        "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
+        "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",
+        "of one environment in a Python loop.",
+    ], "task | Gymnasium steps/s")
+    lines += against("miniworld_frames_per_second", "ratio_to_miniworld", 1, [
+        "Against MiniWorld's maze (OpenGL, one environment in a Python loop), same rooms and image",
+        "size, same machine, same run: our RGB-D frames/s of the whole batch / MiniWorld's.",
+    ], "maze | MiniWorld frames/s")
     return "\n".join(lines) + "\n"
