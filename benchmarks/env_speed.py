@@ -196,15 +196,32 @@ def options_for(cfg: Configuration) -> dict[str, Any]:
     return merged
 
 
+# The run's counts and their defaults: steps and repeats of the timed program, the steps of
+# Gymnasium's and MiniWorld's loops beside it.
+COUNTS = {"steps": 200, "repeats": 3, "gym_steps": 2000, "miniworld_steps": 500}
+
+
+def counts_of(cfg: Configuration) -> dict[str, int]:
+    """``COUNTS`` with the configuration's options over them; each must be >= 1."""
+    options = options_for(cfg)
+    counts = {name: int(options.get(name, default)) for name, default in COUNTS.items()}
+    bad = {name: n for name, n in counts.items() if n < 1}
+    if bad:
+        raise ConfigError("env-speed options: " + ", ".join(f"{k} must be >= 1, got {v}" for k, v in bad.items()))
+    return counts
+
+
+def validate_configuration(cfg: Configuration) -> None:
+    """Bad counts (or option tables) fail before any configuration runs."""
+    counts_of(cfg)
+
+
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
     from envs.registry import make
     from envs.wrappers import wrap
 
-    options = options_for(cfg)
-    steps = int(options.get("steps", 200))
-    repeats = int(options.get("repeats", 3))
-    if steps < 1 or repeats < 1:
-        raise ConfigError(f"env-speed options: steps and repeats must be >= 1, got {steps}, {repeats}")
+    options = counts_of(cfg)
+    steps, repeats = options["steps"], options["repeats"]
     batch = batch_size(cfg.variant)
     name, kwargs = ENVIRONMENTS[cfg.setting]
     env, params = make(name, **kwargs)
@@ -224,18 +241,13 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         for i in range(n_seeds)
     ]
     if "backend" in kwargs:
-        gym_steps = int(options.get("gym_steps", 2000))
-        if gym_steps < 1:
-            raise ConfigError(f"env-speed options: gym_steps must be >= 1, got {gym_steps}")
-        gym_sps = gymnasium_steps_per_second(name, gym_steps)
+        gym_sps = gymnasium_steps_per_second(name, options["gym_steps"])
         for m in metrics:
             m.update(gymnasium_steps_per_second=gym_sps, ratio_to_gymnasium=sps / gym_sps)
     extras = {}
     if name == "Maze3D-v0":
-        mw_steps = int(options.get("miniworld_steps", 500))
-        if mw_steps < 1:
-            raise ConfigError(f"env-speed options: miniworld_steps must be >= 1, got {mw_steps}")
-        mw = miniworld_frames_per_second(params.rooms, params.width, params.height, params.max_steps, mw_steps)
+        mw = miniworld_frames_per_second(params.rooms, params.width, params.height, params.max_steps,
+                                         options["miniworld_steps"])
         if isinstance(mw, str):
             ctx.progress(mw)
             extras["note"] = mw

@@ -118,3 +118,16 @@ def test_table_compares_with_miniworld_where_measured() -> None:
     ]
     table = env_speed.format_table(records, Suite(), "maze3d")
     assert "| maze3d-3 | 200 | 0.5 | 32.0 |" in table
+
+
+def test_a_bad_count_fails_before_any_configuration_runs(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    from conftest import cli_env
+
+    r = subprocess.run([sys.executable, "-m", "jaxplan", "bench", "env-speed", "--preset", "smoke", "--set", "repeats=0",
+                        "--out", str(tmp_path)], capture_output=True, text=True, env=cli_env(), timeout=300)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "repeats must be >= 1, got 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not any(tmp_path.iterdir())
