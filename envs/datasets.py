@@ -437,6 +437,10 @@ def _arrays(dataset: Dataset) -> dict[str, np.ndarray]:
     return {name: np.asarray(getattr(dataset, name)) for name in _FIELDS}
 
 
+def _from_arrays(arrays: dict[str, np.ndarray]) -> Dataset:
+    return Dataset(**{name: arrays[name] for name in _FIELDS})
+
+
 def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = None) -> None:
     save_arrays(path, _arrays(dataset), meta)
 
@@ -444,7 +448,7 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike, meta: dict | None = 
 def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
     """Read a file written by ``save_dataset``: (dataset, metadata)."""
     arrays, meta = load_arrays(path)
-    return Dataset(**{name: arrays[name] for name in _FIELDS}), meta
+    return _from_arrays(arrays), meta
 
 
 def load_or_make_dataset(
@@ -477,4 +481,4 @@ def load_or_make_dataset(
         return _arrays(dataset), dataset_statistics(dataset, embodied)
 
     arrays = load_or_make_arrays(dataset_cache_path(cache_dir, **params), _cache_key(params), make)
-    return Dataset(**{name: arrays[name] for name in _FIELDS})
+    return _from_arrays(arrays)
