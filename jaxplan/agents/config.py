@@ -14,7 +14,19 @@ from flax import struct
 
 from jaxplan.errors import ConfigError
 
-ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac")
+ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac", "a2c")
+# The Stable-Baselines3 defaults, in full, of the algorithms whose defaults are not
+# TrainConfig's (SB3's PPO): A2C (stable_baselines3.A2C; Mnih et al. 2016, synchronous),
+# whose RMSprop constants (alpha 0.99, eps 1e-5) are TrainConfig.rmsprop_*.
+# ``algorithm_config`` and ``setting_config`` start from these.
+ALGORITHM_DEFAULTS: dict[str, dict[str, Any]] = {
+    "a2c": dict(n_steps=5, learning_rate=7e-4, gae_lambda=1.0, optimizer="rmsprop", anneal_lr=False,
+                normalize_advantage=False, gamma=0.99, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5),
+}
+# "mlp": SB3's MlpPolicy on the flattened observation; "cnn": SB3's CnnPolicy, one NatureCNN
+# shared by the policy and the value on the image channels (networks.observation_input).
+NETWORKS: dict[str, tuple[str, ...]] = {"mlp": ALGORITHMS, "cnn": ("ppo", "a2c")}
+OPTIMIZERS: tuple[str, ...] = ("adam", "rmsprop")
 # Forms of an algorithm besides its "default" one: PPOC as the thesis authors' code trains
 # it (jaxplan.agents.ppoc.PPOCAuthors).
 ALGORITHM_VARIANTS: dict[str, tuple[str, ...]] = {"ppoc": ("default", "authors")}
@@ -41,7 +53,8 @@ def _static(default: Any) -> Any:
 
 @struct.dataclass
 class TrainConfig:
-    """One training run of one agent (SB3 PPO semantics; defaults are SB3's)."""
+    """One training run of one agent (SB3 semantics; the defaults are SB3's PPO's, and
+    ``algorithm_config`` applies another algorithm's, ``ALGORITHM_DEFAULTS``)."""
 
     # --- structure (static) ---
     algorithm: str = _static("ppo")
@@ -61,7 +74,12 @@ class TrainConfig:
     anneal_clip: bool = _static(False)
     normalize_obs: bool = _static(False)  # running mean/std of observations (envs.normalize), pooled over envs
     normalize_reward: bool = _static(False)  # rewards / running std of the discounted return (SB3 VecNormalize)
+    network: str = _static("mlp")  # NETWORKS: the policy's torso
+    optimizer: str = _static("adam")  # OPTIMIZERS; SB3's A2C uses RMSprop (use_rms_prop)
     adam_eps: float = _static(1e-5)
+    rmsprop_alpha: float = _static(0.99)  # SB3 A2C's torch RMSprop(alpha, eps)
+    rmsprop_eps: float = _static(1e-5)
+    normalize_advantage: bool = _static(False)  # A2C only (SB3's normalize_advantage); PPO agents always normalise
     return_window: int = _static(100)  # "return" = mean of the last 100 training episodes
     curve_points: int = _static(100)  # learning-curve points kept (downsampled updates)
     eval_envs: int = _static(32)  # greedy evaluation episodes
@@ -92,8 +110,16 @@ class TrainConfig:
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "n_options"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.network not in NETWORKS:
+            raise ConfigError(f"unknown network {self.network!r}; allowed: {', '.join(NETWORKS)}")
+        if self.algorithm not in NETWORKS[self.network]:
+            raise ConfigError(f"network {self.network!r} is for {', '.join(NETWORKS[self.network])}, not {self.algorithm}")
+        if self.network == "cnn" and self.normalize_obs:
+            raise ConfigError("normalize_obs is for flat observations; the cnn network scales its image channels to [0, 1]")
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"unknown optimizer {self.optimizer!r}; allowed: {', '.join(OPTIMIZERS)}")
         mb = min(self.batch_size, self.rollout_size)
-        if self.rollout_size % mb:
+        if self.algorithm != "a2c" and self.rollout_size % mb:  # A2C steps once on the whole rollout
             raise ConfigError(
                 f"batch_size {self.batch_size} must divide n_envs * n_steps = {self.rollout_size}"
             )
@@ -105,6 +131,15 @@ class TrainConfig:
                 f"{self.n_steps} (whole rollouts), or cut each env's rollout into equal chunks (one per minibatch)"
             )
         return self
+
+
+def algorithm_config(algorithm: str, **overrides: Any) -> TrainConfig:
+    """``TrainConfig`` for ``algorithm`` with its SB3 defaults (``ALGORITHM_DEFAULTS``; PPO's
+    for the others) and ``overrides``, validated; e.g. ``algorithm_config("a2c", env="CartPole-v1")``."""
+    try:
+        return TrainConfig(algorithm=algorithm, **{**ALGORITHM_DEFAULTS.get(algorithm, {}), **overrides}).validate()
+    except TypeError as e:
+        raise ConfigError(f"bad training option: {e}") from None
 
 
 def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfig:
@@ -122,6 +157,10 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     n_steps 2048, batch 64 (PPO-LSTM: 64-step chunks of the rollout), 10 epochs, gamma 0.99,
     lambda 0.95, lr 3e-4, clip 0.2, 1e6 steps.
     (rl-zoo's VecNormalize also scales rewards; only observations are normalised here.)
+    A2C (a MiniWorld baseline, not one of the thesis' SOAP-chapter agents): the setting's
+    environment, envs, budget and normalisation with SB3's A2C hyperparameters
+    (``ALGORITHM_DEFAULTS``) instead of the PPO ones (rl-zoo's A2C CartPole-v1 entry is
+    the same: 8 envs and SB3's defaults).
     """
     if setting.startswith("corridor-"):
         try:
@@ -151,6 +190,7 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
         )
     else:
         raise ConfigError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
+    base.update(ALGORITHM_DEFAULTS.get(algorithm, {}))
     base.update(overrides)
     try:
         return TrainConfig(algorithm=algorithm, **base).validate()

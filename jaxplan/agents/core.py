@@ -4,15 +4,18 @@ docs/reference.md#option-agents).
 A whole run is ``train(key, config, algorithm) -> metrics``, nested ``lax.scan``s:
 
     update (n_updates) -> rollout (n_steps, envs batched) -> bootstrap -> algorithm.prepare
-                       -> epochs (n_epochs) -> minibatches -> Adam step
+                       -> epochs (n_epochs) -> minibatches -> Adam (or RMSprop) step
 
 so ``jax.jit(jax.vmap(lambda k: train(k, config, algorithm)))(keys)`` trains all seeds in
-one program. The core owns everything the six agents share: the rollout with auto-reset,
+one program. The core owns everything the agents share: the rollout with auto-reset,
 episode statistics, value bootstrapping (only on truncation that is not termination),
 learning-rate and clip schedules, shuffled minibatch epochs, gradient-norm clipping and
-Adam (eps 1e-5), and the greedy evaluation. An ``Algorithm`` adds only what differs: its
-networks, its per-step memory (option belief, sampled option, LSTM state), what it
-records per step, how it turns a rollout into training targets, and its loss.
+Adam (eps 1e-5) or RMSprop (``config.optimizer``), the observation preprocessing of the
+chosen network (``config.network``: flattened, or a CNN's image) and the greedy
+evaluation. An ``Algorithm`` adds only what differs: its networks, its per-step memory
+(option belief, sampled option, LSTM state), what it records per step, how it turns a
+rollout into training targets, its loss, and whether it trains on minibatch epochs (the
+PPO family) or takes one step on the whole rollout (A2C: ``minibatches = False``).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from envs import registry
 from envs.normalize import NormalizeObservation, NormalizeReward, NormalizeState, find_state, stats_of
 from envs.wrappers import AutoReset, EpisodeStatistics, tree_select
 from jaxplan.agents.config import TrainConfig
-from jaxplan.agents.networks import ActionSpec, Params, flatten_obs
+from jaxplan.agents.networks import ActionSpec, Params, observation_input
 
 PyTree = Any
 
@@ -101,7 +104,7 @@ def progress_remaining(update_index: jax.Array, config: TrainConfig) -> jax.Arra
 class Transition:
     """One rollout step of every env (leaves (N, ...); stacked over time by the scan)."""
 
-    obs: jax.Array  # flattened float32 observation s_t
+    obs: jax.Array  # s_t as the network reads it (observation_input): flat float32, or a CNN's image
     action: jax.Array
     reward: jax.Array
     terminated: jax.Array
@@ -125,8 +128,14 @@ class Algorithm:
     name: str = ""
     # True: minibatches are whole (n_steps-long) env sequences (recurrent policies).
     sequence_minibatches: bool = False
+    # False: one gradient step per rollout on the whole (n_steps * n_envs) batch, with no
+    # epochs or minibatches (n_epochs and batch_size unused): A2C.
+    minibatches: bool = True
 
-    def init_params(self, key: jax.Array, obs_dim: int, spec: ActionSpec, config: TrainConfig) -> Params:
+    def init_params(self, key: jax.Array, obs_dim: int | tuple[int, int, int], spec: ActionSpec,
+                    config: TrainConfig) -> Params:
+        """``obs_dim``: the flat observation's size, or the (H, W, C) image shape where
+        ``config.network`` is "cnn" (``networks.observation_input``)."""
         raise NotImplementedError
 
     def initial_memory(self, config: TrainConfig, spec: ActionSpec) -> PyTree:
@@ -192,7 +201,24 @@ ENV_AXIS = "envs"  # name of the vmap axis over a run's environments (pooled nor
 
 
 def make_env(config: TrainConfig) -> tuple[Any, Any]:
-    return registry.make(config.env, **dict(config.env_kwargs))
+    """The environment and its params. Built eagerly although ``train`` calls this while
+    being traced: an environment that caches params computed with jnp (Maze3D's level
+    bank) would otherwise keep this trace's tracers and leak them into the next program
+    (envs/mjx/base.device_model guards itself the same way)."""
+    with jax.ensure_compile_time_eval():
+        return registry.make(config.env, **dict(config.env_kwargs))
+
+
+def optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Gradient-norm clipping to ``max_grad_norm``, then the step direction the core scales
+    by -lr: Adam (eps ``adam_eps``), or with ``optimizer = "rmsprop"`` torch's RMSprop as
+    SB3's A2C uses it, v <- alpha v + (1 - alpha) g^2 from v = 0, step g / (sqrt(v) + eps)
+    (``rmsprop_alpha``, ``rmsprop_eps``; no momentum, not centred)."""
+    if config.optimizer == "rmsprop":
+        scale = optax.scale_by_rms(decay=config.rmsprop_alpha, eps=config.rmsprop_eps, eps_in_sqrt=False)
+    else:
+        scale = optax.scale_by_adam(eps=config.adam_eps)
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), scale)
 
 
 def training_env(base_env: Any, config: TrainConfig) -> Any:
@@ -282,13 +308,13 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     base_env, env_params = make_env(config)
     env = training_env(base_env, config)  # EpisodeStatistics([NormalizeObservation](AutoReset(env)))
     spec = ActionSpec.from_space(base_env.action_space(env_params))
-    obs_dim = int(np.prod(base_env.observation_space(env_params).shape))
+    preprocess, obs_dim = observation_input(base_env.observation_space(env_params), config.network)
     N, T = config.n_envs, config.n_steps
     n_updates = config.n_updates
 
     key, k_init, k_reset = jax.random.split(key, 3)
     params = algorithm.init_params(k_init, obs_dim, spec, config)
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.scale_by_adam(eps=config.adam_eps))
+    tx = optimizer(config)
     opt_state = tx.init(params)
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None), axis_name=ENV_AXIS)(jax.random.split(k_reset, N), env_params)
     memory0 = _batched(algorithm.initial_memory(config, spec), N)
@@ -297,7 +323,7 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     )
     value = jax.vmap(lambda p, m, o: algorithm.value(p, m, o, config, spec), in_axes=(None, 0, 0))
     env_step = jax.vmap(env.step, in_axes=(0, 0, 0, None), axis_name=ENV_AXIS)
-    flat = jax.vmap(flatten_obs)
+    flat = jax.vmap(preprocess)
 
     def rollout_step(carry, step_key):
         params, env_state, obs, memory, first, episodes = carry
@@ -324,6 +350,11 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
             updates, opt_state = tx.update(grads, opt_state, params)
             params = optax.apply_updates(params, jax.tree.map(lambda u: -lr * u, updates))
             return (params, opt_state), info
+
+        if not algorithm.minibatches:
+            whole = jax.tree.map(lambda x: x.reshape((T * N,) + x.shape[2:]), batch)
+            (params, opt_state), info = minibatch_step((params, opt_state), whole)
+            return params, opt_state, info
 
         def epoch(carry, k):
             mbs = _minibatches(batch, k, config, algorithm.sequence_minibatches)
@@ -376,6 +407,7 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
     training run's final statistics, frozen."""
     env, env_params = make_env(config)
     spec = ActionSpec.from_space(env.action_space(env_params))
+    preprocess, _ = observation_input(env.observation_space(env_params), config.network)
     E = config.eval_envs
     steps = config.eval_steps or int(env_params.max_steps)
     k_reset, k_steps = jax.random.split(key)
@@ -392,7 +424,7 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
     def body(carry, k):
         obs, state, memory, alive, total = carry
         k_act, k_env = jax.random.split(k)
-        action, memory, _ = act(memory, jax.vmap(flatten_obs)(obs), jax.random.split(k_act, E))
+        action, memory, _ = act(memory, jax.vmap(preprocess)(obs), jax.random.split(k_act, E))
         obs, state, reward, terminated, truncated, _ = env_step(
             jax.random.split(k_env, E), state, jax.vmap(spec.to_env)(action), env_params
         )

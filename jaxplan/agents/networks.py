@@ -4,6 +4,10 @@ Parameters are plain dicts of arrays (pytrees). Initialisation follows Stable Ba
 orthogonal weights with per-layer gains (sqrt(2) hidden, 0.01 policy head, 1 value head)
 and zero biases, or PyTorch's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)) where SB3 turns
 orthogonal init off (the recurrent baseline). Layers broadcast over leading axes.
+
+How a network reads an observation is ``observation_input``: the MLP agents read it
+flattened (SB3's FlattenExtractor); the CNN policy (SB3's NatureCNN) reads a float image of
+its image channels scaled to [0, 1].
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.spaces import Box, Discrete, Space
+from envs.spaces import Box, Dict, Discrete, Space
 from jaxplan.errors import ConfigError
 
 Params = dict[str, Any]
@@ -76,6 +80,51 @@ def mlp(layers: Sequence[Params], x: jax.Array, activation: Callable = jnp.tanh)
     for p in layers:
         x = activation(dense(p, x))
     return x
+
+
+# SB3's NatureCNN (Mnih et al. 2015): (out channels, kernel, stride) of its three convolutions
+# (valid padding, torch's default), each followed by a ReLU, then Linear -> 512 and a ReLU.
+NATURE_CNN: tuple[tuple[int, int, int], ...] = ((32, 8, 4), (64, 4, 2), (64, 3, 1))
+NATURE_CNN_FEATURES = 512
+
+
+def conv_init(key: jax.Array, kernel: int, c_in: int, c_out: int, gain: float = SQRT2) -> Params:
+    """A ``kernel`` x ``kernel`` convolution, HWIO weights: orthogonal over the (kernel^2 c_in,
+    c_out) fan-in matrix, as torch's ``orthogonal_`` on a Conv2d weight (SB3), zero bias."""
+    w = orthogonal(key, kernel * kernel * c_in, c_out, gain).reshape(kernel, kernel, c_in, c_out)
+    return {"w": w, "b": jnp.zeros((c_out,), jnp.float32)}
+
+
+def conv(p: Params, x: jax.Array, stride: int) -> jax.Array:
+    """y = x * W + b: valid cross-correlation of NHWC images ``x`` (torch's Conv2d)."""
+    y = jax.lax.conv_general_dilated(x, p["w"], (stride, stride), "VALID",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + p["b"]
+
+
+def nature_cnn_init(key: jax.Array, image_shape: tuple[int, int, int]) -> Params:
+    """NatureCNN for (H, W, C) images; orthogonal gain sqrt(2) throughout, as SB3's
+    features extractor. An 80 x 60 frame leaves 6 x 4 x 64 = 1536 inputs to the dense layer."""
+    H, W, c = image_shape
+    keys = jax.random.split(key, len(NATURE_CNN) + 1)
+    convs, h, w = [], H, W
+    for k, (c_out, kernel, stride) in zip(keys, NATURE_CNN):
+        h, w = (h - kernel) // stride + 1, (w - kernel) // stride + 1
+        if h < 1 or w < 1:
+            raise ConfigError(f"NatureCNN needs images of at least 36 x 36 pixels, got {H} x {W} (H x W)")
+        convs.append(conv_init(k, kernel, c, c_out))
+        c = c_out
+    return {"convs": convs, "dense": dense_init(keys[-1], h * w * c, NATURE_CNN_FEATURES)}
+
+
+def nature_cnn(p: Params, x: jax.Array) -> jax.Array:
+    """(..., H, W, C) images in [0, 1] -> (..., 512) features."""
+    lead = x.shape[:-3]
+    y = x.reshape((-1,) + x.shape[-3:])
+    for layer, (_, _, stride) in zip(p["convs"], NATURE_CNN):
+        y = jax.nn.relu(conv(layer, y, stride))
+    y = jax.nn.relu(dense(p["dense"], y.reshape(y.shape[0], -1)))
+    return y.reshape(lead + (NATURE_CNN_FEATURES,))
 
 
 def lstm_init(key: jax.Array, n_in: int, hidden: int) -> Params:
@@ -187,3 +236,75 @@ def mode_head(dist: jax.Array, head: jax.Array, spec: ActionSpec) -> jax.Array:
 def flatten_obs(obs: jax.Array) -> jax.Array:
     """SB3's FlattenExtractor for one observation: float32, one axis."""
     return jnp.asarray(obs, jnp.float32).reshape(-1)
+
+
+# --- observations ---------------------------------------------------------------------------
+
+ObsInput = tuple[Callable[[Any], jax.Array], int | tuple[int, int, int]]
+
+
+def observation_input(space: Space, network: str) -> ObsInput:
+    """How ``network`` reads one observation of ``space``: (preprocess, input size).
+
+    "mlp": ``flatten_obs`` and the flat size (a Box observation). "cnn": the image
+    channels (``image_channels``) and the image's (H, W, C). The core stores the
+    preprocessed observations in its rollouts and hands the input size to ``init_params``.
+    """
+    if network == "cnn":
+        return image_channels(space)
+    if getattr(space, "shape", None) is None:
+        raise ConfigError(f"the mlp network reads flat Box observations, not {space!r}; use network 'cnn'")
+    return flatten_obs, int(np.prod(space.shape))
+
+
+def _unit_scale(space: Box) -> Callable[[jax.Array], jax.Array]:
+    """x -> (x - low) / (high - low) as float32 (x / 255 for uint8 RGB, SB3's image
+    preprocessing), with a channel axis added to (H, W) images; unbounded boxes stay as they are."""
+    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    bounded = bool(np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low))
+    rank2 = len(space.shape) == 2
+
+    def bounds(b: np.ndarray) -> Any:
+        if b.ndim == 0:
+            return float(b)
+        b = np.broadcast_to(b, space.shape)
+        return jnp.asarray(b[..., None] if rank2 else b)
+
+    low_c, range_c = bounds(low), bounds(high - low)
+
+    def scale(x: jax.Array) -> jax.Array:
+        x = jnp.asarray(x, jnp.float32)
+        x = x[..., None] if rank2 else x
+        return (x - low_c) / range_c if bounded else x
+
+    return scale
+
+
+def image_channels(space: Space) -> ObsInput:
+    """The CNN's input: one (H, W, C) float32 image of the image parts of ``space``, each
+    scaled to [0, 1] by its bounds (``_unit_scale``). A Box of shape (H, W, C) or (H, W) is
+    the image; in a Dict, the Boxes of those shapes are stacked along the channels in the
+    Dict's order (Maze3D: RGB / 255, then depth / its bound, C = 4) and the other entries
+    (Maze3D's pose) are not read: the CNN policy sees the RGB-D frame only.
+    """
+    is_image = lambda s: isinstance(s, Box) and len(s.shape) in (2, 3)  # noqa: E731
+    if isinstance(space, Dict):
+        parts = [(k, s) for k, s in space.spaces.items() if is_image(s)]
+    elif is_image(space):
+        parts = [(None, space)]
+    else:
+        parts = []
+    if not parts:
+        raise ConfigError(f"the cnn network needs image observations (Box (H, W[, C]) or a Dict of them), not {space!r}")
+    sizes = {tuple(s.shape[:2]) for _, s in parts}
+    if len(sizes) > 1:
+        raise ConfigError(f"the cnn network stacks images of one size; {space!r} has sizes {sorted(sizes)}")
+    (H, W), = sizes
+    channels = sum(s.shape[2] if len(s.shape) == 3 else 1 for _, s in parts)
+    scales = [(k, _unit_scale(s)) for k, s in parts]
+
+    def preprocess(obs: Any) -> jax.Array:
+        images = [scale(obs if k is None else obs[k]) for k, scale in scales]
+        return images[0] if len(images) == 1 else jnp.concatenate(images, axis=-1)
+
+    return preprocess, (H, W, channels)

@@ -38,7 +38,7 @@ from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 
 VARIANTS: tuple[str, ...] = ("default", "authors")  # "authors": PPOC only (config.ALGORITHM_VARIANTS)
 OPTIONS: dict[str, type] = {"total_steps": int, "steps_scale": float, "eval_envs": int, "n_options": int}
-LABELS = {"ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP", "ppoem": "PPOEM", "ppo-lstm": "PPO-LSTM", "dac": "DAC"}
+LABELS = {"ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP", "ppoem": "PPOEM", "ppo-lstm": "PPO-LSTM", "dac": "DAC", "a2c": "A2C"}
 
 
 def training_config(algorithm: str, setting: str, options: Mapping[str, Any], variant: str = "default") -> TrainConfig:

@@ -8,6 +8,7 @@ import jax
 
 from jaxplan.agents import core
 from jaxplan.agents.config import ALGORITHMS, TrainConfig, check_variant
+from jaxplan.agents.a2c import A2C
 from jaxplan.agents.core import Algorithm
 from jaxplan.agents.dac import DAC
 from jaxplan.agents.ppo import PPO
@@ -27,6 +28,7 @@ ALGORITHM_CLASSES: dict[tuple[str, str], type[Algorithm]] = {
     ("ppoem", "default"): PPOEM,
     ("ppo-lstm", "default"): PPOLSTM,
     ("dac", "default"): DAC,
+    ("a2c", "default"): A2C,
 }
 
 
