@@ -290,8 +290,11 @@ def params_for_size(size: int, walls: Optional[jax.Array] = None, **overrides: A
 
 @functools.lru_cache(maxsize=8)
 def _default_params(size: int, num_levels: int) -> Maze3DParams:
-    walls = make_levels(jax.random.key(0), num_levels, size) if num_levels > 0 else None
-    return params_for_size(size, walls)
+    # Computed eagerly even when first asked for inside a trace: the cache outlives the
+    # trace, and a cached tracer would leak into the next program that reads it.
+    with jax.ensure_compile_time_eval():
+        walls = make_levels(jax.random.key(0), num_levels, size) if num_levels > 0 else None
+        return params_for_size(size, walls)
 
 
 __all__ = [

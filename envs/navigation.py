@@ -430,5 +430,7 @@ def level_maps(walls: jax.Array, target: jax.Array) -> jax.Array:
 def _default_params(mode: str, num_levels: int, visibility: str = DEFAULT_RULE) -> NavigationParams:
     from envs import datasets  # written separately; imported lazily so this module stands alone
 
-    tasks = datasets.sample_tasks(jax.random.key(0), num_levels, embodied=(mode == EMBODIED))
-    return NavigationEnv(mode, visibility=visibility).make_params(tasks)
+    # Eager even inside a trace: the cache outlives it (a cached tracer would leak).
+    with jax.ensure_compile_time_eval():
+        tasks = datasets.sample_tasks(jax.random.key(0), num_levels, embodied=(mode == EMBODIED))
+        return NavigationEnv(mode, visibility=visibility).make_params(tasks)
