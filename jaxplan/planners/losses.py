@@ -28,7 +28,7 @@ samples share a batch changes.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -178,19 +178,27 @@ def planner_loss(
     done_action: int,
     terms: Sequence[str] = LOSS_TERMS,
     kernel_size: int = 3,
+    sample_weight: Optional[jax.Array] = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L_Q (+ L_A + L_P where the model has them and ``terms`` asks for them) of time-step
-    samples; see module docstring. Returns (total, {"loss", "lq", "la", "lp", "accuracy",
-    "samples"})."""
+    samples; see module docstring. ``sample_weight`` (B,) 0/1 leaves samples out (a batch
+    of fixed shape holding fewer real samples): every mean is then over the samples kept.
+    Returns (total, {"loss", "lq", "la", "lp", "accuracy", "samples"})."""
     B, T = batch.actions.shape
     valid, actions, poses = _masked(batch)
     w = history_weights(batch.time, T, reweighted, beta) * valid
-    q, lq, la, lp = _weighted_terms(plan, poses, actions, valid, w, B, None, done_action, terms, kernel_size)
+    if sample_weight is None:
+        count, lp_weight, keep = B, None, jnp.ones((B,), jnp.float32)
+    else:
+        keep = jnp.asarray(sample_weight, jnp.float32)
+        w = w * keep[:, None]
+        count, lp_weight = jnp.maximum(keep.sum(), 1.0), keep
+    q, lq, la, lp = _weighted_terms(plan, poses, actions, valid, w, count, lp_weight, done_action, terms, kernel_size)
     now = jnp.clip(batch.time, 0, T - 1)
     q_now = jnp.take_along_axis(q, now[:, None, None], axis=1)[:, 0]
     a_now = jnp.take_along_axis(actions, now[:, None], axis=1)[:, 0]
-    accuracy = jnp.mean((jnp.argmax(q_now, -1) == a_now).astype(jnp.float32))
-    return _total(lq, la, lp, terms, accuracy, B)
+    accuracy = (keep * (jnp.argmax(q_now, -1) == a_now)).sum() / count
+    return _total(lq, la, lp, terms, accuracy, count)
 
 
 def episode_loss(

@@ -276,7 +276,9 @@ class VIN(Planner):
     Embodied: V has one channel per orientation and Q has l_q x O channels (a 3D
     convolution of kernel (O, 3, 3) over the full orientation axis is a 2D convolution with
     O input channels); V(o) = max over the l_q channels of orientation o; the policy layer
-    l_q -> A is shared over orientations.
+    l_q -> A is shared over orientations. ``kernel_size`` (3; 5 on the 3D mazes' lattice,
+    where a move spans up to 2 cells: thesis, sec:calvin/baselines) is that of conv_r and
+    conv_v.
 
     Layers and initialisers are the CALVIN repository's (PyTorch defaults, ``torch_uniform``):
     conv_r and conv_v with biases, the reward's 1x1 and the policy layer without. The scale
@@ -291,17 +293,18 @@ class VIN(Planner):
     hidden: int = 150
     q_channels: int = 40
     gamma: float = 0.99
+    kernel_size: int = 3
 
     @nn.compact
     def plan(self, maps: jax.Array, v0: Optional[jax.Array], warm: Optional[jax.Array], K: int) -> Plan:
-        A, O, L = self.num_actions, self.num_orientations, self.q_channels
+        A, O, L, k = self.num_actions, self.num_orientations, self.q_channels, self.kernel_size
         B, H, W, _ = maps.shape
         h = Conv(self.hidden, (3, 3), torch_init=True, name="reward_hidden")(maps)
         reward = Conv(1, (1, 1), torch_init=True, use_bias=False, name="reward")(h)  # (B, H, W, 1)
-        w_r = self.param("q_reward_kernel", torch_uniform(9), (3, 3, 1, L * O))
-        b_r = self.param("q_reward_bias", torch_uniform(9), (L * O,))
-        w_v = self.param("q_value_kernel", torch_uniform(9 * O), (3, 3, O, L * O))
-        b_v = self.param("q_value_bias", torch_uniform(9 * O), (L * O,))
+        w_r = self.param("q_reward_kernel", torch_uniform(k * k), (k, k, 1, L * O))
+        b_r = self.param("q_reward_bias", torch_uniform(k * k), (L * O,))
+        w_v = self.param("q_value_kernel", torch_uniform(k * k * O), (k, k, O, L * O))
+        b_v = self.param("q_value_bias", torch_uniform(k * k * O), (L * O,))
         # The iterations run batch-last: V (O, H, W, B), Q (O, L, H, W, B) (fast on CPU).
         to_q = lambda x: x.reshape((O, L) + x.shape[1:])  # channel index o * L + l
         q_reward = to_q(conv2d_batch_last(reward.transpose(3, 1, 2, 0), w_r) + b_r[:, None, None, None])
@@ -320,7 +323,7 @@ class VIN(Planner):
         if O == 1:
             motion, R, V = w_v[:, :, 0, :].transpose(2, 0, 1), q_reward[0], V[0]
         else:
-            motion = w_v.reshape(3, 3, O, O, L).transpose(4, 3, 2, 0, 1)
+            motion = w_v.reshape(k, k, O, O, L).transpose(4, 3, 2, 0, 1)
             R = q_reward.transpose(1, 0, 2, 3, 4)  # (L, O, H, W, B)
         _, q = grid_value_iteration_batched(motion, jnp.ones_like(R), R, self.gamma, iterations=K,
                                             terminal_action=None, v0=V)
@@ -399,15 +402,19 @@ def make_model(
     vin_q_channels: int = 40,
     gppn_kernel: int = 9,
     gamma: float = 0.99,
+    motion_size: int = 3,
 ) -> Planner:
-    """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4)."""
+    """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4);
+    ``motion_size``: the side of CALVIN's motion kernel and of VIN's transition filters."""
     A = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
     O = grid.NUM_ORIENTATIONS if embodied else 1
     if algorithm == "calvin":
         done = grid.EMBODIED_DONE if embodied else grid.DONE
-        return CALVIN(num_actions=A, terminal_action=done, iterations=iterations, num_orientations=O, hidden=hidden, gamma=gamma)
+        return CALVIN(num_actions=A, terminal_action=done, iterations=iterations, num_orientations=O, hidden=hidden,
+                      gamma=gamma, motion_size=motion_size)
     if algorithm == "vin":
-        return VIN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, q_channels=vin_q_channels, gamma=gamma)
+        return VIN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, q_channels=vin_q_channels,
+                   gamma=gamma, kernel_size=motion_size)
     if algorithm == "gppn":
         return GPPN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, kernel_size=gppn_kernel)
     raise ValueError(f"unknown planner {algorithm!r}; allowed: {', '.join(ALGORITHMS)}")
