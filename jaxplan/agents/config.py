@@ -61,6 +61,8 @@ class TrainConfig:
     variant: str = _static("default")  # the algorithm's form (ALGORITHM_VARIANTS)
     env: str = _static("Corridor-v0")
     env_kwargs: tuple[tuple[str, Any], ...] = _static(())  # e.g. (("length", 3),)
+    # The greedy evaluation's environment keywords (None: env_kwargs), e.g. unseen levels.
+    eval_env_kwargs: Any = _static(None)
     total_steps: int = _static(8_000)  # rounded up to whole rollouts, as SB3 does
     n_envs: int = _static(1)
     n_steps: int = _static(64)  # rollout length per env

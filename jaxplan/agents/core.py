@@ -404,8 +404,10 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
     """Mean undiscounted return of ``config.eval_envs`` greedy episodes (the first episode
     of each env, at most ``eval_steps`` steps; the agent's memory runs as in training).
     With ``config.normalize_obs`` the observations are normalised by ``obs_stats``, the
-    training run's final statistics, frozen."""
-    env, env_params = make_env(config)
+    training run's final statistics, frozen. The environment is ``config.eval_env_kwargs``'s
+    where set (e.g. levels not trained on)."""
+    env, env_params = make_env(config if config.eval_env_kwargs is None
+                               else config.replace(env_kwargs=tuple(config.eval_env_kwargs)))
     spec = ActionSpec.from_space(env.action_space(env_params))
     preprocess, _ = observation_input(env.observation_space(env_params), config.network)
     E = config.eval_envs
