@@ -113,6 +113,8 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
                               f"{'(0, inf)' if k == 'learning_rate' else '[0, 1)'}, got {v!r}")
         if k == "loss" and v not in tr.LOSSES:
             raise ConfigError(f"{cfg.suite}: option loss must be one of {', '.join(tr.LOSSES)}, got {v!r}")
+        if k == "lr_schedule" and v not in tr.LR_SCHEDULES:
+            raise ConfigError(f"{cfg.suite}: option lr_schedule must be one of {', '.join(tr.LR_SCHEDULES)}, got {v!r}")
         if k == "group_norm" and not isinstance(v, bool):
             raise ConfigError(f"{cfg.suite}: option group_norm must be true or false, got {v!r}")
     return merged

@@ -53,7 +53,7 @@ from jaxplan.planners.losses import LOSS_TERMS, Batch, planner_loss
 from jaxplan.planners.models import ALGORITHMS, Plan, scores_at
 from jaxplan.planners.lpn import frame_sums
 from jaxplan.planners.navigator3d import BACKBONES, MOTION_SIZE, Navigator3D, make_navigator
-from jaxplan.planners.training import DEFAULT_LEARNING_RATE, LOSSES, TrainState, lr_scale
+from jaxplan.planners.training import DEFAULT_LEARNING_RATE, LOSSES, LR_SCHEDULES, TrainState, lr_scale
 
 # Value-iteration steps K per planner and maze size.
 DEFAULT_ITERATIONS = {"calvin": {3: 40, 8: 80}, "vin": {3: 40, 8: 80}, "gppn": {3: 20, 8: 20}}
@@ -102,7 +102,9 @@ class Planner3DConfig:
             raise ConfigError(f"unknown backbone {self.backbone!r}; allowed: {', '.join(BACKBONES)}")
         if self.loss not in LOSSES:
             raise ConfigError(f"unknown loss {self.loss!r}; allowed: {', '.join(LOSSES)}")
-        stride = 2 ** 2  # the LPN's image encoder halves the image twice
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; allowed: {', '.join(LR_SCHEDULES)}")
+        stride = 2 ** len(self.channels[:2])  # each of the LPN's two image-encoder blocks halves the image
         if self.image_width % stride or self.image_height % stride or self.image_width < 1 or self.image_height < 1:
             raise ConfigError(f"image_width and image_height must be positive multiples of {stride}, "
                               f"got {self.image_width} x {self.image_height}")

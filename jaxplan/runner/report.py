@@ -33,7 +33,7 @@ THESIS_METHODS: dict[str, tuple[str, ...]] = {
     "calvin": ("vin", "gppn"),
     "soap": ("ppo", "ppoc", "ppoem", "ppo-lstm", "dac"),
 }
-LABELS = {"calvin": "CALVIN", "vin": "VIN", "gppn": "GPPN", "ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP",
+LABELS = {"calvin": "CALVIN", "vin": "VIN", "gppn": "GPPN", "a2c": "A2C", "ppo": "PPO", "ppoc": "PPOC", "soap": "SOAP",
           "ppoem": "PPOEM", "ppo-lstm": "PPO-LSTM", "dac": "DAC"}
 METRIC_BETTER = {"collision_share": "lower", "val_loss": "lower", "loss": "lower"}
 PROFILE_FILE = "performance_profile.png"
