@@ -109,6 +109,7 @@ def test_same_seed_same_training_epoch(tiny):
                            np.asarray(jax.tree_util.tree_leaves(s1.params)[0]))
 
 
+@pytest.mark.slow  # compiles both forms; the smoke preset runs the driver
 def test_epoch_runner_gives_the_numbers_of_the_pure_epoch(tiny):
     """The suite's driver (one compiled step per update, seeds vmapped) and ``train_epoch``
     (one program) run the same pieces: the same losses and parameters."""
