@@ -105,6 +105,21 @@ class Outcomes:
     failure: jax.Array
 
 
+def select(mask: jax.Array, new: Any, old: Any) -> Any:
+    """``new`` where ``mask`` (P,) is true, else ``old``, leaf by leaf (leading axis P)."""
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(jnp.reshape(mask, mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def refill_slots(ended: jax.Array, level: jax.Array, next_level: jax.Array, count: int):
+    """A pool's slots whose episode ``ended`` (P,) take the next of ``count`` levels, in slot
+    order: (takes (P,), each slot's level, the next level not yet taken)."""
+    rank = next_level + jnp.cumsum(ended) - 1
+    takes = ended & (rank < count)
+    new_level = jnp.where(takes, rank, level).astype(jnp.int32)
+    return takes, new_level, next_level + jnp.sum(takes).astype(jnp.int32)
+
+
 def rollout_pool(
     env: NavigationEnv,
     plan_fn: PlanFn,
@@ -131,8 +146,6 @@ def rollout_pool(
     level_params = lambda idx: jax.tree_util.tree_map(lambda x: x[idx], bank)
     reset = jax.vmap(lambda p: env.reset(jax.random.key(0), p))
     step = jax.vmap(lambda s, a, p: env.step(jax.random.key(0), s, a, p))
-    select = lambda m, new, old: jax.tree_util.tree_map(
-        lambda a, b: jnp.where(jnp.reshape(m, m.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
     slot_level = jnp.arange(P, dtype=jnp.int32)
     obs, state = reset(level_params(slot_level))
@@ -166,11 +179,7 @@ def rollout_pool(
                            last_value=plan.value[0], last_reward=plan.reward[0])
         first = select(first_running, recorded, first)
         first_running = first_running & ~ended[0]
-        # Slots that ended take the next levels, in slot order.
-        rank = next_level + jnp.cumsum(ended) - 1
-        takes = ended & (rank < N)
-        new_level = jnp.where(takes, rank, level).astype(jnp.int32)
-        next_level = next_level + jnp.sum(takes).astype(jnp.int32)
+        takes, new_level, next_level = refill_slots(ended, level, next_level, N)
         fresh_obs, fresh_state = reset(level_params(new_level))
         obs = select(takes, fresh_obs, nobs)
         state = select(takes, fresh_state, nstate)

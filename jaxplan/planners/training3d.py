@@ -53,6 +53,7 @@ from jaxplan.planners.losses import LOSS_TERMS, Batch, planner_loss
 from jaxplan.planners.models import ALGORITHMS, Plan, scores_at
 from jaxplan.planners.lpn import frame_sums
 from jaxplan.planners.navigator3d import BACKBONES, MOTION_SIZE, Navigator3D, make_navigator
+from jaxplan.planners.rollout import refill_slots, select
 from jaxplan.planners.training import DEFAULT_LEARNING_RATE, LOSSES, LR_SCHEDULES, TrainState, lr_scale
 
 # Value-iteration steps K per planner and maze size.
@@ -524,8 +525,6 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
     outcome = (jnp.zeros(N, bool), jnp.zeros(N, jnp.int32))
     first = (jnp.zeros((limit + 1, 3), jnp.float32).at[0].set(levels.start[0]), value[0], value[0],
              jnp.array(False), jnp.zeros((), jnp.int32))
-    select = lambda m, new, old: jax.tree_util.tree_map(
-        lambda a, b: jnp.where(jnp.reshape(m, m.shape + (1,) * (a.ndim - 1)), a, b), new, old)
     carry = (state, memory, value, jnp.zeros(P, jnp.int32), slot_level, jnp.ones(P, bool), jnp.int32(P), outcome,
              first, jnp.array(True))
 
@@ -551,10 +550,7 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
         recorded = (poses.at[t[0] + 1].set(nstate.pose[0]), plan.value[0], plan.reward[0], info["success"][0], t[0] + 1)
         first = select(first_running, recorded, first)
         first_running = first_running & ~ended[0]
-        rank = next_level + jnp.cumsum(ended) - 1
-        takes = ended & (rank < N)
-        new_level = jnp.where(takes, rank, level).astype(jnp.int32)
-        next_level = next_level + jnp.sum(takes).astype(jnp.int32)
+        takes, new_level, next_level = refill_slots(ended, level, next_level, N)
         state = select(takes, state_of_level(new_level), nstate)
         memory = select(takes, fresh_memory(P), memory)
         t = jnp.where(takes, 0, t + 1)
