@@ -80,9 +80,9 @@ _POSITIVE_INT = {"train_trajectories", "val_trajectories", "test_mazes", "epochs
                  "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch"}
 
 
-def _options_for(cfg: Configuration) -> dict[str, Any]:
-    """The preset options, then the setting's sub-table, then the planner's, then
-    ``[PLANNER.SETTING]``; names and values checked."""
+def _layered(cfg: Configuration) -> dict[str, Any]:
+    """The preset options, then the setting's sub-table, then the algorithm's, then
+    ``[ALGORITHM.SETTING]``, each over the last; table names checked."""
     merged: dict[str, Any] = {}
     for k, v in cfg.options.items():
         if isinstance(v, Mapping):
@@ -92,9 +92,15 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
             continue
         merged[k] = v
     merged.update(cfg.options.get(cfg.setting, {}))
-    planner = {k: v for k, v in cfg.options.get(cfg.algorithm, {}).items() if not isinstance(v, Mapping)}
-    merged.update(planner)
-    merged.update(cfg.options.get(cfg.algorithm, {}).get(cfg.setting, {}))
+    own = cfg.options.get(cfg.algorithm, {})
+    merged.update({k: v for k, v in own.items() if not isinstance(v, Mapping)})
+    merged.update(own.get(cfg.setting, {}))
+    return merged
+
+
+def _options_for(cfg: Configuration) -> dict[str, Any]:
+    """A planner's options (``_layered``), names and values checked."""
+    merged = _layered(cfg)
     allowed = set(DATA_OPTIONS) | set(CONFIG_OPTIONS)
     for k, v in merged.items():
         if k not in allowed:
@@ -159,11 +165,7 @@ def rl_config(cfg: Configuration):
     from jaxplan.agents.config import algorithm_config
 
     _check_names(cfg)
-    opts = {k: v for k, v in cfg.options.items() if not isinstance(v, Mapping)}
-    opts.update(cfg.options.get(cfg.setting, {}))
-    opts.update({k: v for k, v in cfg.options.get(cfg.algorithm, {}).items() if not isinstance(v, Mapping)})
-    opts.update(cfg.options.get(cfg.algorithm, {}).get(cfg.setting, {}))
-    opts = {k: v for k, v in opts.items() if k in RL_OPTIONS}  # the planners' options do not apply
+    opts = {k: v for k, v in _layered(cfg).items() if k in RL_OPTIONS}  # the planners' options do not apply
     for k, v in opts.items():
         if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "train_levels" else 1):
             raise ConfigError(f"{cfg.suite}: option {k} must be a {'non-negative' if k == 'train_levels' else 'positive'} "
