@@ -97,6 +97,24 @@ def test_loss_gradient_reaches_the_image_encoder_and_the_planner(tiny):
     assert max(np.abs(g).max() for g in planner) > 0
 
 
+def test_motion_init_std_sets_the_start_of_calvins_motion_kernel(tiny):
+    """s = 0: P uniform over (o', 5 x 5), so every transition's L_P term starts at log(8 * 25);
+    the authors' s = 1: a nearly one-hot random P, whose mean cross-entropy is far larger."""
+    config = tiny[0]
+    for std in (0.0, 1.0):
+        c = dataclasses.replace(config, motion_init_std=std)
+        params = jax.jit(lambda k: tr.init_state(k, c))(jax.random.key(1)).params
+        w = np.asarray(params["params"]["planner"]["motion_weights"])
+        assert w.shape == (tr.NUM_ACTIONS, 8, 8, 5, 5)
+        logits = c.model().planner.motion_temperature * w.reshape(tr.NUM_ACTIONS, 8, -1)  # as CALVIN.motion
+        ce = -np.asarray(jax.nn.log_softmax(logits, axis=-1)).mean()  # over (a, o) and every class
+        if std == 0.0:
+            assert (w == 0).all()
+            np.testing.assert_allclose(ce, np.log(8 * 25), rtol=1e-6)
+        else:
+            assert 0.8 < w.std() < 1.2 and ce > 4 * np.log(8 * 25)
+
+
 def test_same_seed_same_training_epoch(tiny):
     config, data, shape, state = tiny
     epoch = jax.jit(lambda s: tr.train_epoch(s, config, data, data, shape, shape))
@@ -176,7 +194,8 @@ def test_rl_baselines_train_with_the_near_target_relaxation_and_test_on_fresh_ma
 
 
 @pytest.mark.parametrize("options", [{"channels": [8, 8]}, {"epochs": 0}, {"loss": "other"}, {"bogus": 1},
-                                     {"image_width": 30}, {"dropout": 1.5}, {"maze-3x3": {"epochs": "x"}}])
+                                     {"image_width": 30}, {"dropout": 1.5}, {"maze-3x3": {"epochs": "x"}},
+                                     {"motion_init_std": -1.0}])
 def test_bad_options_are_config_errors(options):
     from jaxplan.planners import suite3d
 

@@ -202,7 +202,10 @@ class CALVIN(Planner):
     Availability: Conv3x3(C -> hidden) -> ReLU -> Conv1x1(hidden -> (A + 1) * O'), O' = 1 in
     2D, 8 embodied; A(s, a) = sigmoid(logit_a(s) - logit_threshold(s)).
     Motion: P = softmax(10 W) over the kh x kw offsets (2D, W of shape (A, kh, kw)) or jointly
-    over (o', offset) for each (a, o) (embodied, W of shape (A, O, O, kh, kw)).
+    over (o', offset) for each (a, o) (embodied, W of shape (A, O, O, kh, kw)); W ~ N(0, s^2)
+    with s = ``motion_init_std`` (the authors' code: s = 1, a nearly one-hot random P; s = 0
+    starts P uniform, so L_P starts at log(number of offsets) rather than the tens of nats
+    of the one-hot start that the 200 classes of the embodied 5 x 5 kernel give).
     Reward (thesis, eq:calvin/method/reward_function):
     R(s, a) = A * sum_d P(d | a) r(a, d) - (1 - A) softplus(r_fail).
     Backup (thesis, eq:calvin/method/proposed_update):
@@ -219,6 +222,7 @@ class CALVIN(Planner):
     gamma: float = 0.99
     motion_size: int = 3
     motion_temperature: float = 10.0
+    motion_init_std: float = 1.0
 
     @property
     def embodied(self) -> bool:
@@ -228,11 +232,11 @@ class CALVIN(Planner):
         """(motion logits, P) with the shapes of the class docstring (logits flattened)."""
         A, O, k = self.num_actions, self.num_orientations, self.motion_size
         if self.embodied:
-            w = self.param("motion_weights", nn.initializers.normal(1.0), (A, O, O, k, k))
+            w = self.param("motion_weights", nn.initializers.normal(self.motion_init_std), (A, O, O, k, k))
             logits = self.motion_temperature * w.reshape(A, O, O * k * k)
             P = jax.nn.softmax(logits, axis=-1).reshape(A, O, O, k, k)
         else:
-            w = self.param("motion_weights", nn.initializers.normal(1.0), (A, k, k))
+            w = self.param("motion_weights", nn.initializers.normal(self.motion_init_std), (A, k, k))
             logits = self.motion_temperature * w.reshape(A, k * k)
             P = jax.nn.softmax(logits, axis=-1).reshape(A, k, k)
         return logits, P
@@ -403,15 +407,17 @@ def make_model(
     gppn_kernel: int = 9,
     gamma: float = 0.99,
     motion_size: int = 3,
+    motion_init_std: float = 1.0,
 ) -> Planner:
     """The planner ``algorithm`` for 2D (9 actions, done = 8) or embodied (5 actions, done = 4);
-    ``motion_size``: the side of CALVIN's motion kernel and of VIN's transition filters."""
+    ``motion_size``: the side of CALVIN's motion kernel and of VIN's transition filters;
+    ``motion_init_std``: CALVIN's motion-weight initialisation (``CALVIN``)."""
     A = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
     O = grid.NUM_ORIENTATIONS if embodied else 1
     if algorithm == "calvin":
         done = grid.EMBODIED_DONE if embodied else grid.DONE
         return CALVIN(num_actions=A, terminal_action=done, iterations=iterations, num_orientations=O, hidden=hidden,
-                      gamma=gamma, motion_size=motion_size)
+                      gamma=gamma, motion_size=motion_size, motion_init_std=motion_init_std)
     if algorithm == "vin":
         return VIN(num_actions=A, iterations=iterations, num_orientations=O, hidden=hidden, q_channels=vin_q_channels,
                    gamma=gamma, kernel_size=motion_size)

@@ -71,5 +71,5 @@ def make_navigator(config: Any, lattice: PlanningGrid, env_params: Any) -> Navig
         backbone = cnn_backbone_for(env_params, lattice, group_norm=c.group_norm, dropout=c.dropout, window=c.window)
     planner = make_model(c.algorithm, embodied=True, iterations=c.iterations, hidden=c.hidden,
                          vin_q_channels=c.vin_q_channels, gppn_kernel=c.gppn_kernel, gamma=c.gamma,
-                         motion_size=MOTION_SIZE)
+                         motion_size=MOTION_SIZE, motion_init_std=c.motion_init_std)
     return Navigator3D(backbone=backbone, planner=planner)

@@ -74,7 +74,7 @@ DATA_OPTIONS = {"train_trajectories": 1000, "val_trajectories": 200, "test_mazes
 CONFIG_OPTIONS = ("loss", "epochs", "iterations", "hidden", "channels", "height_bins", "window", "dropout",
                   "group_norm", "image_width", "image_height", "vin_q_channels", "gppn_kernel", "learning_rate",
                   "lr_schedule", "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps",
-                  "rollout_batch")
+                  "rollout_batch", "motion_init_std")
 _POSITIVE_INT = {"train_trajectories", "val_trajectories", "test_mazes", "epochs", "iterations", "hidden",
                  "height_bins", "window", "image_width", "image_height", "vin_q_channels", "gppn_kernel",
                  "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch"}
@@ -113,6 +113,8 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
                                 or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in v)):
             raise ConfigError(f"{cfg.suite}: option channels must be a list of 4 positive integers "
                               f"(image encoder x 2, map encoder x 2), got {v!r}")
+        if k == "motion_init_std" and (isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0):
+            raise ConfigError(f"{cfg.suite}: option motion_init_std must be a number >= 0, got {v!r}")
         if k in ("learning_rate", "dropout") and (isinstance(v, bool) or not isinstance(v, (int, float))
                                                   or not (v > 0 if k == "learning_rate" else 0 <= v < 1)):
             raise ConfigError(f"{cfg.suite}: option {k} must be a number in "
@@ -148,8 +150,9 @@ def planner_config(cfg: Configuration) -> tuple[tr.Planner3DConfig, dict[str, in
         fields["channels"] = tuple(fields["channels"])
     if "learning_rate" in fields:
         fields["learning_rate"] = float(fields["learning_rate"])
-    if "dropout" in fields:
-        fields["dropout"] = float(fields["dropout"])
+    for k in ("dropout", "motion_init_std"):
+        if k in fields:
+            fields[k] = float(fields[k])
     config = tr.Planner3DConfig(algorithm=cfg.algorithm, backbone=cfg.variant, size=SIZES[cfg.setting],
                                 **fields).resolved()
     data = {k: int(opts.get(k, d)) for k, d in DATA_OPTIONS.items()}

@@ -83,6 +83,7 @@ class Planner3DConfig:
     vin_q_channels: int = 40
     gppn_kernel: int = 5
     gamma: float = 0.99
+    motion_init_std: float = 1.0  # CALVIN's motion weights W ~ N(0, s^2) (models.CALVIN)
     beta: float = 0.1  # the reweighted loss' decay (embodied, as in 2D)
     learning_rate: Optional[float] = None
     lr_schedule: str = "constant"
