@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
 
@@ -109,13 +109,20 @@ def plot_curves(path: Path, curves: Mapping[str, Mapping[str, Any]]) -> None:
     plt.close(f)
 
 
-def write_figures(out_dir: Path, extras: Mapping[str, Any]) -> None:
+def write_figures(out_dir: Path, extras: Mapping[str, Any], plots: Optional[Mapping[str, tuple[str, Any]]] = None) -> None:
+    """Per configuration (``extras``: label -> its extra data), ``figures/PREFIXLABEL.png`` from
+    each entry of ``plots`` (extra key -> (file prefix, plot(path, label, data))) that the
+    configuration has (default: ``"figure"`` by ``plot_configuration``), and one
+    ``training_curves.png`` of every configuration's ``curve``."""
+    plots = {"figure": ("", plot_configuration)} if plots is None else plots
     curves = {}
     for label, e in extras.items():
         if not isinstance(e, Mapping):
             continue
-        if "figure" in e:
-            plot_configuration(out_dir / "figures" / (label.replace("/", "__") + ".png"), label, e["figure"])
+        name = label.replace("/", "__")
+        for key, (prefix, plot) in plots.items():
+            if e.get(key) is not None:
+                plot(out_dir / "figures" / f"{prefix}{name}.png", label, e[key])
         if e.get("curve", {}).get("epoch"):
             curves[label] = e["curve"]
     if curves:

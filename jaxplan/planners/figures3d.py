@@ -23,7 +23,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from envs import grid
-from jaxplan.planners.figures import _matplotlib, plot_curves
+from jaxplan.planners import figures
+from jaxplan.planners.figures import _matplotlib
 
 STRIP_FRAMES = 4
 
@@ -118,16 +119,5 @@ def plot_motion(path: Path, label: str, kernel: np.ndarray) -> None:
 
 
 def write_figures(out_dir: Path, extras: Mapping[str, Any]) -> None:
-    curves = {}
-    for label, e in extras.items():
-        if not isinstance(e, Mapping):
-            continue
-        name = label.replace("/", "__")
-        if "figure" in e:
-            plot_episode(out_dir / "figures" / f"{name}.png", label, e["figure"])
-        if e.get("motion") is not None:
-            plot_motion(out_dir / "figures" / f"motion__{name}.png", label, e["motion"])
-        if e.get("curve", {}).get("epoch"):
-            curves[label] = e["curve"]
-    if curves:
-        plot_curves(out_dir / "training_curves.png", curves)
+    """``figures.write_figures`` with the episode strips and the learnt forward motion."""
+    figures.write_figures(out_dir, extras, {"figure": ("", plot_episode), "motion": ("motion__", plot_motion)})
