@@ -450,3 +450,19 @@ def test_set_overrides_a_preset_option_and_keys_resume_by_it(suite_file, tmp_pat
     for bad, message in ((["--set", "steps"], "--set takes KEY=VALUE"), (["--set", "steps=-2"], "option steps must be")):
         r = _cli("bench", str(suite_file), "--out", str(tmp_path / "bad"), *bad)
         assert r.returncode == 2 and message in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr
+
+
+def test_layered_options_apply_setting_then_algorithm_then_both_and_name_bad_tables():
+    from jaxplan.errors import ConfigError
+    from jaxplan.runner.api import Configuration
+
+    options = {"epochs": 1, "lr": 0.1, "easy": {"epochs": 2, "lr": 0.2}, "sgd": {"epochs": 3, "hard": {"epochs": 5}},
+               "momentum": {"epochs": 4}}
+    cfg = lambda alg, setting, opts=options: Configuration("s", "p", alg, setting, "a", (0,), opts)
+    assert cfg("sgd", "easy").layered_options(["sgd", "momentum"], ["easy", "hard"]) == {"epochs": 3, "lr": 0.2}
+    assert cfg("sgd", "hard").layered_options(["sgd", "momentum"], ["easy", "hard"]) == {"epochs": 5, "lr": 0.1}
+    assert cfg("momentum", "hard").layered_options(["sgd", "momentum"], ["easy", "hard"]) == {"epochs": 4, "lr": 0.1}
+    with pytest.raises(ConfigError, match=r"option table \[adam\] must be named after a planner or a setting"):
+        cfg("sgd", "easy", {**options, "adam": {}}).layered_options(["sgd", "momentum"], ["easy", "hard"])
+    with pytest.raises(ConfigError, match=r"option table \[sgd.medium\] must be named after a setting"):
+        cfg("sgd", "easy", {"sgd": {"medium": {}}}).layered_options(["sgd", "momentum"], ["easy", "hard"])

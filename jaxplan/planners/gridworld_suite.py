@@ -131,16 +131,7 @@ def options_for(cfg: Configuration) -> dict[str, Any]:
         merged.update(clip_norm=40.0, learning_rate=0.001, batch_maps=32)  # the GPPN code's defaults
     if cfg.setting == MAZE_SETTING:
         merged.update(vin_q_channels=40, costs="unit")  # the project's VIN on these mazes (docs/reference.md#planners)
-    tables = set(ALGORITHMS) | set(SETTINGS)
-    for k, v in cfg.options.items():
-        if isinstance(v, Mapping):
-            if k not in tables:
-                raise ConfigError(f"{cfg.suite}: option table [{k}] must be named after a planner or a setting "
-                                  f"({', '.join(sorted(tables))})")
-        else:
-            merged[k] = v
-    merged.update(cfg.options.get(cfg.setting, {}))
-    merged.update(cfg.options.get(cfg.algorithm, {}))
+    merged.update(cfg.layered_options(ALGORITHMS, SETTINGS))
     for k, v in merged.items():
         if k not in DEFAULTS and k != "iterations":
             raise ConfigError(f"{cfg.suite}: unknown option {k!r}; allowed: {', '.join(sorted([*DEFAULTS, 'iterations']))}")

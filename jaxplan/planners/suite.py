@@ -91,26 +91,9 @@ _INT_OPTIONS = {"epochs", "batch_size", "hidden", "iterations", "rollout_batch",
 
 
 def _options_for(cfg: Configuration) -> dict[str, Any]:
-    """The preset options, then the setting's sub-table, then the planner's sub-table
-    applied over them; names and values checked."""
-    merged: dict[str, Any] = {}
-    for k, v in cfg.options.items():
-        if isinstance(v, Mapping):
-            if k not in ALGORITHMS and k not in SETTINGS:
-                raise ConfigError(f"{cfg.suite}: option table [{k}] must be named after a planner or a setting "
-                                  f"({', '.join(ALGORITHMS + SETTINGS)})")
-            continue
-        merged[k] = v
-    merged.update(cfg.options.get(cfg.setting, {}))
-    planner = dict(cfg.options.get(cfg.algorithm, {}))
-    for k, v in list(planner.items()):
-        if isinstance(v, Mapping):
-            if k not in SETTINGS:
-                raise ConfigError(f"{cfg.suite}: option table [{cfg.algorithm}.{k}] must be named after a setting "
-                                  f"({', '.join(SETTINGS)})")
-            del planner[k]
-    merged.update(planner)
-    merged.update(cfg.options.get(cfg.algorithm, {}).get(cfg.setting, {}))
+    """The preset options with the configuration's sub-tables over them
+    (``Configuration.layered_options``); names and values checked."""
+    merged = cfg.layered_options(ALGORITHMS, SETTINGS)
     allowed = set(DATA_OPTIONS) | set(CONFIG_OPTIONS)
     for k, v in merged.items():
         if k not in allowed:
@@ -220,6 +203,16 @@ def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState,
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in loaded]), history, segments
 
 
+def resume(ctx: RunContext, path: Path, state: tr.TrainState) -> tuple[tr.TrainState, list, list]:
+    """(state, history, segments): the checkpoint at ``path`` when there is a usable one and
+    the run is not ``--fresh`` (said in the progress), else ``state`` with no epochs."""
+    restored = None if ctx.fresh else load_checkpoint(path, state)
+    if restored is None:
+        return state, [], []
+    ctx.progress(f"resumed from {path.name} after epoch {len(restored[1])}")
+    return restored
+
+
 def add_segment(segments: list[dict[str, Any]], segment: Mapping[str, Any], epoch: int) -> list[dict[str, Any]]:
     """``segments`` with 1-based ``epoch`` credited to the invocation ``segment``
     (``jaxplan.runner.provenance.segment``): the last entry's epoch range grows when it is
@@ -267,12 +260,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     init = jax.jit(jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config, train_samples.maps[0])))
     state = map_seed_batches(init, raw_keys, width=width)
     ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds, width)
-    history: list[dict[str, list[float]]] = []
-    segments: list[dict[str, Any]] = []
-    restored = None if ctx.fresh else load_checkpoint(ckpt, state)
-    if restored is not None:
-        state, history, segments = restored
-        ctx.progress(f"resumed from {ckpt.name} after epoch {len(history)}")
+    state, history, segments = resume(ctx, ckpt, state)
 
     epoch_fn = jax.vmap(lambda s, trs, vas, cl: tr.train_epoch(s, config, trs, vas, cl), in_axes=(0, None, None, None))
     compile_s = 0.0

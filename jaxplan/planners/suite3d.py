@@ -54,7 +54,7 @@ from jaxplan.planners import training3d as tr
 from jaxplan.planners.models import ALGORITHMS as PLANNERS
 from jaxplan.planners.navigator3d import BACKBONES
 from jaxplan.planners.suite import TRAINING_MODULES as TRAINING_MODULES_2D
-from jaxplan.planners.suite import add_segment, load_checkpoint, save_checkpoint, timed_compile
+from jaxplan.planners.suite import add_segment, resume, save_checkpoint, timed_compile
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 from jaxplan.runner.seeds import first_seed_batch, map_seed_batches, seed_keys
 
@@ -80,27 +80,9 @@ _POSITIVE_INT = {"train_trajectories", "val_trajectories", "test_mazes", "epochs
                  "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch"}
 
 
-def _layered(cfg: Configuration) -> dict[str, Any]:
-    """The preset options, then the setting's sub-table, then the algorithm's, then
-    ``[ALGORITHM.SETTING]``, each over the last; table names checked."""
-    merged: dict[str, Any] = {}
-    for k, v in cfg.options.items():
-        if isinstance(v, Mapping):
-            if k not in ALGORITHMS and k not in SETTINGS:
-                raise ConfigError(f"{cfg.suite}: option table [{k}] must be named after a planner or a setting "
-                                  f"({', '.join(ALGORITHMS + SETTINGS)})")
-            continue
-        merged[k] = v
-    merged.update(cfg.options.get(cfg.setting, {}))
-    own = cfg.options.get(cfg.algorithm, {})
-    merged.update({k: v for k, v in own.items() if not isinstance(v, Mapping)})
-    merged.update(own.get(cfg.setting, {}))
-    return merged
-
-
 def _options_for(cfg: Configuration) -> dict[str, Any]:
-    """A planner's options (``_layered``), names and values checked."""
-    merged = _layered(cfg)
+    """A planner's options (``Configuration.layered_options``), names and values checked."""
+    merged = cfg.layered_options(ALGORITHMS, SETTINGS)
     allowed = set(DATA_OPTIONS) | set(CONFIG_OPTIONS)
     for k, v in merged.items():
         if k not in allowed:
@@ -168,7 +150,8 @@ def rl_config(cfg: Configuration):
     from jaxplan.agents.config import algorithm_config
 
     _check_names(cfg)
-    opts = {k: v for k, v in _layered(cfg).items() if k in RL_OPTIONS}  # the planners' options do not apply
+    # The planners' options do not apply.
+    opts = {k: v for k, v in cfg.layered_options(ALGORITHMS, SETTINGS).items() if k in RL_OPTIONS}
     for k, v in opts.items():
         if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "train_levels" else 1):
             raise ConfigError(f"{cfg.suite}: option {k} must be a {'non-negative' if k == 'train_levels' else 'positive'} "
@@ -275,12 +258,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     init = jax.jit(jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config)))
     state = map_seed_batches(init, seed_keys(seeds), width=width)
     ckpt = checkpoint_path(Path(ctx.cache_dir), config, data, seeds, width)
-    history: list[dict[str, list[float]]] = []
-    segments: list[dict[str, Any]] = []
-    restored = None if ctx.fresh else load_checkpoint(ckpt, state)
-    if restored is not None:
-        state, history, segments = restored
-        ctx.progress(f"resumed from {ckpt.name} after epoch {len(history)}")
+    state, history, segments = resume(ctx, ckpt, state)
 
     runner = tr.EpochRunner(config, train_data, val_data, train_shape, val_shape)
     compile_s = 0.0

@@ -50,6 +50,30 @@ class Configuration:
     def label(self) -> str:
         return f"{self.algorithm}/{self.setting}/{self.variant}"
 
+    def layered_options(self, algorithms: Sequence[str], settings: Sequence[str]) -> dict[str, Any]:
+        """The preset options with the sub-tables of this configuration applied over them, in
+        order: ``[SETTING]``, ``[ALGORITHM]``, ``[ALGORITHM.SETTING]``. A sub-table named after
+        neither one of ``algorithms`` nor one of ``settings`` (or, inside an algorithm's, not a
+        setting) is a ConfigError."""
+        from jaxplan.errors import ConfigError
+
+        def plain(table: Mapping[str, Any], allowed: Sequence[str], where: str) -> dict[str, Any]:
+            out = {}
+            for k, v in table.items():
+                if not isinstance(v, Mapping):
+                    out[k] = v
+                elif k not in allowed:
+                    raise ConfigError(f"{self.suite}: option table [{where}{k}] must be named after "
+                                      f"{'a planner or a setting' if not where else 'a setting'} ({', '.join(allowed)})")
+            return out
+
+        own = self.options.get(self.algorithm, {})
+        merged = plain(self.options, tuple(algorithms) + tuple(settings), "")
+        merged.update(self.options.get(self.setting, {}))
+        merged.update(plain(own, tuple(settings), f"{self.algorithm}."))
+        merged.update(own.get(self.setting, {}))
+        return merged
+
 
 @dataclass
 class SeedRun:
