@@ -261,16 +261,17 @@ def true_lattice_map(lattice, walls, target):
 def test_calvin_with_true_lattice_model_reaches_the_target_in_the_3d_mazes():
     """P = the lattice's true moves, A = their legality on the true map, reward at the goal:
     CALVIN's greedy closed-loop episodes in Maze3D (its noisy continuous motion, the action
-    read at the lattice state of the pose, replanned every step with a warm start) end with
-    done at the target. Checks the lattice's conventions (orientation, heading, forward
-    offsets, row/column) against the environment through the 5 x 5 embodied planner."""
+    read at the lattice state of the pose, replanned every step with K = 20 backups warm-started
+    from the last step's V, the thesis' embodied K) end with done at the target. Checks the
+    lattice's conventions (orientation, heading, forward offsets, row/column) against the
+    environment through the 5 x 5 embodied planner."""
     from envs.maze3d import Maze3D, params_for_size
     from jaxplan.planners.models import scores_at
 
     params = params_for_size(3, None)
     config = tr.Planner3DConfig(size=3).resolved()
     lattice = config.lattice()
-    model, weights = oracle_calvin(lattice, iterations=60)
+    model, weights = oracle_calvin(lattice, iterations=20)
     env = Maze3D(3, num_levels=0)
     levels = tr.sample_levels(jax.random.key(5), 16, params)
 
