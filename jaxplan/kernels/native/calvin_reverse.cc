@@ -310,10 +310,6 @@ void RunBlockIndex(const Problem& p, int64_t j) {
   last ? RunBlock<0, 0, true>(p, b0, n) : RunBlock<0, 0, false>(p, b0, n);
 }
 
-void CopyIfNeeded(float* dst, const float* src, size_t n) {
-  if (dst != src) std::memcpy(dst, src, n * sizeof(float));
-}
-
 ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffer<ffi::F32> vs, ffi::Buffer<ffi::F32> reward,
                    ffi::Buffer<ffi::F32> motion, ffi::Buffer<ffi::F32> coef,
                    ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<ffi::F32> accr_in,
@@ -346,14 +342,11 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffe
   p.reward = reward.typed_data();
   p.motion = motion.typed_data();
   p.coef = coef.typed_data();
-  p.gV = gv_out->typed_data();
-  p.accR = accr_out->typed_data();
-  p.accG = accg_out->typed_data();
-  p.accP = accp_out->typed_data();
-  CopyIfNeeded(p.gV, gv_in.typed_data(), gv_in.element_count());
-  CopyIfNeeded(p.accR, accr_in.typed_data(), accr_in.element_count());
-  CopyIfNeeded(p.accG, accg_in.typed_data(), accg_in.element_count());
-  CopyIfNeeded(p.accP, accp_in.typed_data(), accp_in.element_count());
+  const Accumulators acc = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
+  p.gV = acc.gV;
+  p.accR = acc.accR;
+  p.accG = acc.accG;
+  p.accP = acc.accP;
   if (p.L == 0) return ffi::Error::Success();
 
   ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p](int64_t j) { RunBlockIndex(p, j); });
@@ -363,21 +356,11 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffe
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse2D, Reverse,
-                              ffi::Ffi::Bind()
+                              BindAccumulators(ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // early Vs
                                   .Arg<ffi::Buffer<ffi::F32>>()  // Vs
                                   .Arg<ffi::Buffer<ffi::F32>>()  // reward
                                   .Arg<ffi::Buffer<ffi::F32>>()  // motion
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coef
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // gV
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accR
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accG
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accP
-                                  .Attr<int64_t>("kh")
-                                  .Attr<int64_t>("kw")
-                                  .Attr<int64_t>("terminal")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  ));

@@ -381,10 +381,6 @@ void RunBlockIndex(const Problem& p, int64_t j) {
   in4 ? RunBlock<0, 0, 0, true>(p, b0, n) : RunBlock<0, 0, 0, false>(p, b0, n);
 }
 
-void CopyIfNeeded(float* dst, const float* src, size_t n) {
-  if (dst != src) std::memcpy(dst, src, n * sizeof(float));
-}
-
 bool SameDims(ffi::Span<const int64_t> a, ffi::Span<const int64_t> b) {
   return a.size() == b.size() && std::equal(a.begin(), a.end(), b.begin());
 }
@@ -426,14 +422,11 @@ ffi::Error Reverse3D(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early_v, ffi::B
   p.vs_n = vs_n.typed_data();
   p.coef = coef.typed_data();
   p.motion = motion.typed_data();
-  p.gV = gv_out->typed_data();
-  p.accR = accr_out->typed_data();
-  p.accG = accg_out->typed_data();
-  p.accP = accp_out->typed_data();
-  CopyIfNeeded(p.gV, gv_in.typed_data(), gv_in.element_count());
-  CopyIfNeeded(p.accR, accr_in.typed_data(), accr_in.element_count());
-  CopyIfNeeded(p.accG, accg_in.typed_data(), accg_in.element_count());
-  CopyIfNeeded(p.accP, accp_in.typed_data(), accp_in.element_count());
+  const Accumulators acc = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
+  p.gV = acc.gV;
+  p.accR = acc.accR;
+  p.accG = acc.accG;
+  p.accP = acc.accP;
   if (p.L == 0) return ffi::Error::Success();
 
   ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p](int64_t j) { RunBlockIndex(p, j); });
@@ -443,7 +436,7 @@ ffi::Error Reverse3D(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early_v, ffi::B
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse3D, Reverse3D,
-                              ffi::Ffi::Bind()
+                              BindAccumulators(ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()  // early V
                                   .Arg<ffi::Buffer<ffi::S8>>()   // early idx
@@ -453,14 +446,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxplanCalvinReverse3D, Reverse3D,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // N_sel
                                   .Arg<ffi::Buffer<ffi::F32>>()  // coef
                                   .Arg<ffi::Buffer<ffi::F32>>()  // motion
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // gV
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accR
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accG
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // accP
-                                  .Attr<int64_t>("kh")
-                                  .Attr<int64_t>("kw")
-                                  .Attr<int64_t>("terminal")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  ));

@@ -20,6 +20,7 @@
 #include <memory>
 #include <new>
 #include <thread>
+#include <utility>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -120,6 +121,48 @@ inline void ForEachBlock(ffi::ThreadPool& pool, int64_t blocks, std::function<vo
   // the last blocks run on other threads: yield while waiting (on a busy machine a spinning
   // caller takes the time slices those threads need)
   while (sh->done.load(std::memory_order_acquire) < sh->blocks) std::this_thread::yield();
+}
+
+// The reverse passes' carried cotangent gV and their three accumulators (accR, accG, accP):
+// each is an input the pass adds to and returns (XLA may give the output the input's
+// buffer; otherwise the output starts as a copy of it).
+struct Accumulators {
+  float* gV;
+  float* accR;
+  float* accG;
+  float* accP;
+};
+
+inline float* StartFrom(ffi::Buffer<ffi::F32> in, ffi::ResultBuffer<ffi::F32>& out) {
+  float* dst = out->typed_data();
+  const float* src = in.typed_data();
+  if (dst != src) std::memcpy(dst, src, in.element_count() * sizeof(float));
+  return dst;
+}
+
+inline Accumulators StartAccumulators(ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<ffi::F32> accr_in,
+                                      ffi::Buffer<ffi::F32> accg_in, ffi::Buffer<ffi::F32> accp_in,
+                                      ffi::ResultBuffer<ffi::F32>& gv_out, ffi::ResultBuffer<ffi::F32>& accr_out,
+                                      ffi::ResultBuffer<ffi::F32>& accg_out, ffi::ResultBuffer<ffi::F32>& accp_out) {
+  return {StartFrom(gv_in, gv_out), StartFrom(accr_in, accr_out), StartFrom(accg_in, accg_out),
+          StartFrom(accp_in, accp_out)};
+}
+
+// The tail of a reverse pass's FFI binding: gV, accR, accG, accP in, the motion kernel's
+// size and the terminal action as attributes, gV, accR, accG, accP out.
+template <typename Binding>
+auto BindAccumulators(Binding binding) {
+  return std::move(binding).template Arg<ffi::Buffer<ffi::F32>>()  // gV
+      .template Arg<ffi::Buffer<ffi::F32>>()            // accR
+      .template Arg<ffi::Buffer<ffi::F32>>()            // accG
+      .template Arg<ffi::Buffer<ffi::F32>>()            // accP
+      .template Attr<int64_t>("kh")
+      .template Attr<int64_t>("kw")
+      .template Attr<int64_t>("terminal")
+      .template Ret<ffi::Buffer<ffi::F32>>()
+      .template Ret<ffi::Buffer<ffi::F32>>()
+      .template Ret<ffi::Buffer<ffi::F32>>()
+      .template Ret<ffi::Buffer<ffi::F32>>();
 }
 
 }  // namespace jaxplan_native
