@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 
 from conftest import cli_env, fixture_suite_text
+from jaxplan import cli
 from jaxplan.runner import results as res
 from jaxplan.runner.bench import run_suite
 from jaxplan.runner.watchdog import IdleWatchdog
@@ -36,6 +38,19 @@ def _run(suite_file: Path, out: Path, **kw) -> dict:
 def _cli(*args: str, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "jaxplan", *args], capture_output=True, text=True,
                           env=cli_env(**env), timeout=300)
+
+
+def _cli_here(capsys, *args: str) -> tuple[int, str]:
+    """``jaxplan.cli.main`` in this process (the bad-input cases need no interpreter of their
+    own): its exit status, argparse's included, and what it wrote to stderr."""
+    previous = signal.getsignal(signal.SIGTERM)  # main() installs its own SIGTERM handler
+    try:
+        status = cli.main(list(args))
+    except SystemExit as e:
+        status = e.code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return status, capsys.readouterr().err
 
 
 def test_results_files_have_schema_and_provenance(suite_file, tmp_path):
@@ -103,6 +118,7 @@ def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
                                                                               + second["configurations"]]
 
 
+@pytest.mark.slow
 def test_a_stalled_configuration_stops_the_sweep_with_one_line_and_resumes(suite_file, tmp_path):
     """A configuration that stops using the CPU (a deadlocked XLA:CPU pool) ends the run
     after JAXPLAN_IDLE_LIMIT seconds with exit status 3 and one line naming it, instead of
@@ -147,6 +163,7 @@ def test_a_bad_idle_limit_is_one_line_and_writes_nothing(suite_file, tmp_path, v
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_changed_suite_does_not_resume_stale_partial(suite_file, tmp_path):
     out = tmp_path / "out"
     r = _cli("bench", str(suite_file), "--out", str(out), JAXPLAN_TEST_CRASH_AT="sgd/hard/a")
@@ -268,6 +285,7 @@ def test_bad_suite_file_types_are_one_line_errors(tmp_path):
             load_suite_file(p)
 
 
+@pytest.mark.slow
 def test_a_partial_file_of_another_shape_is_a_one_line_error(suite_file, tmp_path):
     out = tmp_path / "out"
     d = out / "fixture" / "smoke"
@@ -321,16 +339,28 @@ BAD_SUITES = {
 
 
 @pytest.mark.parametrize("case", sorted(BAD_SUITES))
-def test_bad_suite_files_exit_2_with_one_line(case, tmp_path):
+def test_bad_suite_files_exit_2_with_one_line(case, tmp_path, capsys):
     text, expected = BAD_SUITES[case]
+    p = tmp_path / "fixture.toml"
+    p.write_text(text)
+    status, stderr = _cli_here(capsys, "bench", str(p), "--out", str(tmp_path / "out"))
+    assert status == 2, (status, stderr)
+    err = stderr.strip().splitlines()
+    assert err[-1].startswith("jaxplan: error:") and expected in err[-1], stderr
+    assert not (tmp_path / "out" / "fixture" / "smoke" / "results.json").exists()
+
+
+def test_a_bad_suite_file_ends_the_jaxplan_process_with_status_2_and_no_traceback(tmp_path):
+    """The cases above through a process of their own: the status reaches the shell and no
+    traceback is printed."""
+    text, expected = BAD_SUITES["not toml"]
     p = tmp_path / "fixture.toml"
     p.write_text(text)
     r = _cli("bench", str(p), "--out", str(tmp_path / "out"))
     assert r.returncode == 2, (r.returncode, r.stderr)
-    err = r.stderr.strip().splitlines()
-    assert err[-1].startswith("jaxplan: error:") and expected in err[-1], r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("jaxplan: error:") and expected in last, r.stderr
     assert "Traceback" not in r.stderr
-    assert not (tmp_path / "out" / "fixture" / "smoke" / "results.json").exists()
 
 
 @pytest.mark.parametrize("args,expected", [
@@ -342,11 +372,11 @@ def test_bad_suite_files_exit_2_with_one_line(case, tmp_path):
     (["frobnicate"], "invalid choice"),
     ([], "required"),
 ])
-def test_cli_bad_input_exit_2(args, expected):
-    r = _cli(*args)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and expected in lines[0], r.stderr
+def test_cli_bad_input_exit_2(args, expected, capsys):
+    status, stderr = _cli_here(capsys, *args)
+    assert status == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and expected in lines[0], stderr
 
 
 def test_cli_list_shows_suites_and_presets():
@@ -434,6 +464,7 @@ def test_git_dirty_counts_untracked_code_but_not_other_files(tmp_path):
     assert git_commit(tmp_path)["git_dirty"] is True
 
 
+@pytest.mark.slow
 def test_set_overrides_a_preset_option_and_keys_resume_by_it(suite_file, tmp_path):
     """--set KEY=VALUE replaces a preset option for the run: recorded in the provenance, and
     part of each configuration's resume key (a run with another value redoes everything)."""
