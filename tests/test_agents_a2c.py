@@ -101,6 +101,7 @@ def test_rmsprop_steps_as_torch_with_gradient_clipping():
         np.testing.assert_allclose(np.asarray(p), tp.detach().numpy(), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_a2c_same_seed_same_numbers_and_one_step_on_the_whole_rollout():
     config = setting_config("a2c", "corridor-3", total_steps=640)
     a, b = _run(config, [3, 3, 4]), _run(config, [3, 3, 4])
@@ -148,6 +149,7 @@ def test_nature_cnn_matches_torch():
     np.testing.assert_allclose(y.reshape(6, 512), t.numpy(), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_cnn_policy_on_a_batch_of_maze3d_observations():
     """The CNN reads RGB / 255 and depth / its bound stacked (60 x 80 x 4; the pose is not
     read); one NatureCNN is shared by the policy and the value heads, as SB3's CnnPolicy."""
@@ -184,6 +186,7 @@ def test_cnn_policy_on_a_batch_of_maze3d_observations():
         assert float(jnp.abs(g).max()) > 0
 
 
+@pytest.mark.slow
 def test_network_options_are_validated():
     with pytest.raises(ConfigError, match="network 'cnn' is for ppo, a2c"):
         setting_config("soap", "corridor-3", network="cnn")

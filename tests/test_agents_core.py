@@ -136,6 +136,7 @@ def test_minibatches_are_a_permutation_and_sequences_keep_time_order():
 _orthogonal = jax.jit(nn.orthogonal, static_argnums=(1, 2, 3))
 
 
+@pytest.mark.slow
 def test_orthogonal_init_is_orthonormal_and_haar():
     for n_in, n_out in [(5, 64), (64, 64), (64, 3)]:
         w = np.asarray(_orthogonal(jax.random.key(n_in), n_in, n_out, 2.0))
@@ -227,6 +228,7 @@ def test_suite_options_are_validated():
     assert suite.resume_options(Configuration("s", "p", "ppo", "cartpole", "default", (0,), {"total_steps": 5}, 1)) == {"total_steps": 5}
 
 
+@pytest.mark.slow
 def test_random_policy_baseline_matches_gymnasium_cartpole():
     """The normalised score's 0: a random policy on the JAX CartPole scores what it scores on
     Gymnasium's own CartPole-v1 (about 22; 100 episodes per seed, 3 seeds vs 600 episodes)."""

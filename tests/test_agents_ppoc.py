@@ -46,6 +46,7 @@ def test_termination_advantage_value():
     assert float(termination_advantage(q, pi_omega, jnp.int32(1), 0.01)) == pytest.approx(2.01)
 
 
+@pytest.mark.slow
 def test_termination_advantage_is_detached():
     """The termination loss trains only the termination head (and the policy trunk
     below it): its gradient w.r.t. the Q network and the policy over options is zero."""
@@ -68,6 +69,7 @@ def test_termination_advantage_is_detached():
     assert float(jnp.abs(jax.jit(jax.grad(undetached))(params)["q"]["w"]).sum()) > 0
 
 
+@pytest.mark.slow
 def test_starts_are_excluded_from_the_termination_loss():
     params = jax.jit(lambda k: option_critic_init(k, 5, SPEC, CONFIG))(jax.random.key(0))
     obs = jax.random.normal(jax.random.key(1), (4, 5))
@@ -136,6 +138,7 @@ def test_authors_variant_is_ppoc_only_and_trains_reproducibly():
     assert not np.array_equal(a["final_value_loss"], default["final_value_loss"])
 
 
+@pytest.mark.slow
 def test_authors_switch_at_a_start_redraws_the_next_option():
     """At an episode start the option is drawn from pi_Omega and the switch is forced to 1,
     so the option carried to step 1 is a fresh draw: with pi_Omega putting all mass on one
@@ -173,6 +176,7 @@ def _dac_batch(n: int = 12, options: int = 3):
     return DAC(), params, batch, config
 
 
+@pytest.mark.slow
 def test_dac_high_value_loss_trains_every_option_value():
     """The high MDP's value V_H = sum_z P_old(z) Q(s, z) is fitted too (the authors' DAC), so
     Q of options never sampled gets a gradient; the low-level loss alone trains only Q(s, z_t)."""
@@ -184,6 +188,7 @@ def test_dac_high_value_loss_trains_every_option_value():
     np.testing.assert_array_equal(np.asarray(grad_q)[:, 1:], 0.0)
 
 
+@pytest.mark.slow
 def test_dac_option_heads_have_their_own_network_and_entropy_bonus():
     """pi_Omega and the terminations read a third MLP ("trans"), not the policy MLP; the
     loss falls by option_ent_coef * H(P(. | s, z_prev)) exactly."""

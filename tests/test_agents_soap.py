@@ -8,6 +8,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from jaxplan.agents.ppoem import conditional_posterior, option_backward, option_posteriors
@@ -178,6 +179,7 @@ def test_soap_loss_gradient_at_old_params_is_the_goa_gradient_and_clips():
     np.testing.assert_allclose(grad_far, 0.0, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_transition_network_rows_are_distributions():
     config = TrainConfig(n_options=4)
     spec = ActionSpec(True, 2)

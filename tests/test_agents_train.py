@@ -17,6 +17,7 @@ from jaxplan.runner.seeds import run_seeds
 
 
 
+@pytest.mark.slow  # make test: the runner's same-seed test
 def test_same_seed_same_numbers_and_seeds_differ():
     config = setting_config("ppo", "corridor-3", total_steps=640)
     run = jax.jit(jax.vmap(make_train(config)))
@@ -86,7 +87,8 @@ class _PointTarget(Environment):
 registry.register("PointTarget-test", _PointTarget, overwrite=True)
 
 
-@pytest.mark.parametrize("algorithm", ["ppo", pytest.param("soap", marks=pytest.mark.slow)])
+@pytest.mark.slow  # the soap-mujoco smoke preset trains Gaussian PPO
+@pytest.mark.parametrize("algorithm", ["ppo", "soap"])
 def test_gaussian_actions_learn_a_continuous_bandit(algorithm):
     config = TrainConfig(algorithm=algorithm, env="PointTarget-test", total_steps=6400, n_steps=64,
                          batch_size=64, n_epochs=10, gae_lambda=1.0, learning_rate=1e-3, eval_envs=64)

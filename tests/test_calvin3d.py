@@ -83,6 +83,7 @@ def test_pooled_sums_equal_a_plain_loop_over_frames_and_points():
         np.testing.assert_array_equal(counts[s], want_count)
 
 
+@pytest.mark.slow  # the calvin-3d smoke preset trains the LPN and CALVIN end to end
 def test_loss_gradient_reaches_the_image_encoder_and_the_planner(tiny):
     config, data, shape, state = tiny
     grads = jax.jit(jax.grad(lambda p: tr.loss_on_batch(p, config, data, jnp.arange(3), jax.random.key(2), shape)[0]))(
@@ -97,6 +98,7 @@ def test_loss_gradient_reaches_the_image_encoder_and_the_planner(tiny):
     assert max(np.abs(g).max() for g in planner) > 0
 
 
+@pytest.mark.slow
 def test_motion_init_std_sets_the_start_of_calvins_motion_kernel(tiny):
     """s = 0: P uniform over (o', 5 x 5), so every transition's L_P term starts at log(8 * 25);
     the authors' s = 1: a nearly one-hot random P, whose mean cross-entropy is far larger."""
@@ -115,6 +117,7 @@ def test_motion_init_std_sets_the_start_of_calvins_motion_kernel(tiny):
             assert 0.8 < w.std() < 1.2 and ce > 4 * np.log(8 * 25)
 
 
+@pytest.mark.slow
 def test_same_seed_same_training_epoch(tiny):
     config, data, shape, state = tiny
     epoch = jax.jit(lambda s: tr.train_epoch(s, config, data, data, shape, shape))
@@ -159,6 +162,7 @@ def test_rollout_memory_equals_pooling_the_last_frames(window):
         np.testing.assert_array_equal(np.asarray(memory.counts[0]), np.asarray(counts[0]))
 
 
+@pytest.mark.slow
 def test_rollouts_are_deterministic_and_end_within_the_step_limit(tiny):
     config, data, shape, state = tiny
     levels = tr.sample_levels(jax.random.key(3), 5, config.env_params())
@@ -258,6 +262,7 @@ def true_lattice_map(lattice, walls, target):
     return jnp.stack(channels, axis=-1).astype(jnp.float32)
 
 
+@pytest.mark.slow
 def test_calvin_with_true_lattice_model_reaches_the_target_in_the_3d_mazes():
     """P = the lattice's true moves, A = their legality on the true map, reward at the goal:
     CALVIN's greedy closed-loop episodes in Maze3D (its noisy continuous motion, the action

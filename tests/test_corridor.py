@@ -133,7 +133,7 @@ def test_default_params_never_truncate() -> None:
     assert env.default_params == CorridorParams(length=6, max_steps=7)
 
 
-@pytest.mark.parametrize("length", [1, 3])
+@pytest.mark.parametrize("length", [1, pytest.param(3, marks=pytest.mark.slow)])
 def test_shared_env_check(length: int) -> None:
     env = Corridor(length)
     report = check_env(env, env.default_params, num_steps=4 * (length + 1), batch=3, check_render=True)

@@ -24,6 +24,8 @@ from test_oracles import (
 
 SMALL = dict(height_cells=3, width_cells=3, min_moves=4)  # 7x7 grids: quick to compile
 BATCH = dict(batch_size=4)  # one compiled batch shape serves all the small datasets
+# The module-scoped datasets below are built once, on one test worker.
+pytestmark = pytest.mark.xdist_group("datasets")
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +51,7 @@ def test_sample_tasks_2d_meets_the_thesis_setting(tasks_2d):
     assert len({m.tobytes() for m in walls}) == 16
 
 
+@pytest.mark.slow
 def test_sample_tasks_embodied(tasks_embodied, tasks_2d):
     tasks = tasks_embodied
     walls, start, target = (np.asarray(x) for x in (tasks.walls, tasks.start, tasks.target))
@@ -77,6 +80,7 @@ def test_new_style_and_legacy_keys_give_the_same_tasks():
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_pair_draws_are_uniform_over_far_pairs():
     """One draw accepted w.p. q(t) / (F - min_moves): accepted (target, start) pairs must be
     uniform over all pairs at least min_moves moves apart (chi-square)."""
@@ -137,6 +141,7 @@ def test_make_dataset_contents(small_dataset):
         assert ds.lengths[n] >= 4 + 1
 
 
+@pytest.mark.slow
 def test_make_dataset_is_deterministic_and_batch_size_free(small_dataset):
     same = datasets.make_dataset(0, 10, **SMALL, **BATCH)
     for name in ("walls", "target", "start", "poses", "actions", "lengths"):

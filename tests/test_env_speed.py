@@ -14,7 +14,8 @@ from envs.spaces import Box, Discrete
 from envs.wrappers import wrap
 
 
-@pytest.mark.parametrize("name", [pytest.param("Maze-v0", marks=pytest.mark.slow), "MazePartial-v0"])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["Maze-v0", "MazePartial-v0"])
 def test_dropping_the_observation_keeps_the_same_steps(name: str) -> None:
     """With and without the observation checksum the rollout takes the same steps (same
     rewards and episode ends), so the two steps/s figures time the same trajectories; the

@@ -197,7 +197,7 @@ def test_no_terminal_action_and_warm_start():
     close(Q, Qr)
 
 
-@pytest.mark.parametrize("O", [None, 2])
+@pytest.mark.parametrize("O", [None, pytest.param(2, marks=pytest.mark.slow)])
 def test_batched_and_vmapped_forms_match_single_problems(O):
     B = 3
     motion, available, reward = problem(4, A=5, O=O, batch=B)
@@ -245,7 +245,7 @@ def jnp_max(Q):
 
 
 @pytest.mark.parametrize("O,k,A,vmaxes", [(None, 3, 5, (first_max, jnp_max)), pytest.param(None, 5, 3, (first_max,), marks=pytest.mark.slow),
-                                            (2, 3, 3, (first_max,)),
+                                            pytest.param(2, 3, 3, (first_max,), marks=pytest.mark.slow),
                                             pytest.param(8, 3, 5, (first_max,), marks=pytest.mark.slow)])  # the native embodied passes' shape
 def test_custom_gradients_equal_autodiff_of_reference(O, k, A, vmaxes):
     motion, available, reward = problem(6, A=A, H=5, W=6, O=O, k=k)
@@ -261,6 +261,7 @@ def test_custom_gradients_equal_autodiff_of_reference(O, k, A, vmaxes):
             assert np.abs(np.asarray(gk)).max() > 0
 
 
+@pytest.mark.slow
 def test_gradient_of_v0():
     motion, available, reward = problem(7, A=4)
     v0 = jnp.asarray(np.random.default_rng(2).normal(size=reward.shape[1:]), jnp.float32)
@@ -285,6 +286,7 @@ def tied_problem():
     return motion, available, reward
 
 
+@pytest.mark.slow
 def test_ties_take_the_first_maximising_action():
     motion, available, reward = tied_problem()
     weights = jnp.asarray(np.random.default_rng(3).normal(size=reward.shape), jnp.float32)
@@ -319,6 +321,7 @@ def test_memory_strategies_give_identical_numbers(O, K):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_jit_vmap_grad_through_the_whole_loop():
     """jax.grad of a loss through vmap(grid_value_iteration): finite, non-zero, equal to
     the per-sample references; vmap of grad gives per-sample kernel gradients."""
@@ -341,6 +344,7 @@ def test_jit_vmap_grad_through_the_whole_loop():
     close(per_sample(motion, available, reward), per_sample_ref(motion, available, reward), GRAD_RTOL, GRAD_ATOL)
 
 
+@pytest.mark.slow
 def test_gradient_with_respect_to_gamma_and_batched_entry():
     B, K = 2, 3
     motion, available, reward = problem(12, A=3, O=2, H=4, W=5, batch=B)
@@ -372,7 +376,7 @@ def _native_and_xla(monkeypatch, build):
     return out["1"], out["0"]
 
 
-@pytest.mark.parametrize("A,terminal", [(5, 4), (40, None)])  # CALVIN-like; VIN's 40 q channels
+@pytest.mark.parametrize("A,terminal", [(5, 4), pytest.param(40, None, marks=pytest.mark.slow)])  # CALVIN-like; VIN's 40 q channels
 def test_native_reverse_is_built_and_used_on_cpu(A, terminal):
     """``make install`` builds the library; the compiled CALVIN 2D gradient calls it."""
     from jaxplan.kernels import _native
@@ -436,6 +440,7 @@ def test_native_reverse_equals_the_xla_form(monkeypatch, B, A, k, batched_motion
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_native_reverse_takes_the_first_of_tied_actions(monkeypatch):
     motion, available, reward = tied_problem()
     weights = jnp.asarray(np.random.default_rng(3).normal(size=reward.shape), jnp.float32)
@@ -564,9 +569,9 @@ def plain_case(seed, B, moves, cell_reward, coef, legal, walls=False):
     [
         (5, GRID_MOVES, False, "gamma", True, False),  # one partial lane block
         (21, GRID_MOVES, True, "lane_gamma", True, True),  # full blocks and a partial one; -inf values
-        (13, GRID_MOVES, False, "available", False, False),  # no legality mask
-        (9, GRID_MOVES, True, "available", True, True),  # 0 * -inf: NaN Q where a move is legal
-        (17, ODD_MOVES, True, "available", True, True),  # moves not the grid's: the general loop
+        pytest.param(13, GRID_MOVES, False, "available", False, False, marks=pytest.mark.slow),  # no legality mask
+        pytest.param(9, GRID_MOVES, True, "available", True, True, marks=pytest.mark.slow),  # 0 * -inf: NaN Q where a move is legal
+        pytest.param(17, ODD_MOVES, True, "available", True, True, marks=pytest.mark.slow),  # moves not the grid's: the general loop
     ],
 )
 def test_native_plain_forward_equals_the_xla_form_bit_for_bit(monkeypatch, B, moves, cell_reward, coef, legal, walls):

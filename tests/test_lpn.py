@@ -145,6 +145,7 @@ def test_point_cells_edges_and_invalid_points() -> None:
     assert cells[-1] == (1 * N + 7) * N + 2
 
 
+@pytest.mark.slow
 def test_points_of_rendered_walls_lie_in_wall_cells() -> None:
     """Frames of real mazes: points of pixels that see a wall (not floor, ceiling or box) lie
     in lattice cells that are not free space (or just outside the lattice: the border walls),

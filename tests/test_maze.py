@@ -64,7 +64,7 @@ def test_7x7_maze_is_the_thesis_15x15_grid():
         assert (~walls).sum() == 97
 
 
-@pytest.mark.parametrize("h,w", [(1, 1), (5, 2), (4, 6)])
+@pytest.mark.parametrize("h,w", [(1, 1), pytest.param(5, 2, marks=pytest.mark.slow), pytest.param(4, 6, marks=pytest.mark.slow)])
 def test_mazes_of_other_sizes_are_perfect(h, w):
     for walls in _mazes(1, 16, h, w):
         _assert_perfect(walls, h, w)

@@ -111,7 +111,7 @@ def random_state(key, params):
 # --------------------------------------------------------------------------- rendering
 
 
-@pytest.mark.parametrize("size", [3, 8])
+@pytest.mark.parametrize("size", [3, pytest.param(8, marks=pytest.mark.slow)])
 def test_depth_is_exact_against_python_ray_casting(size) -> None:
     params = small_params(size)
     render = jax.jit(lambda w, p, t: render_rgbd(w, p, t, params))
@@ -164,6 +164,7 @@ def test_rgb_is_uint8_and_places_look_different() -> None:
 
 
 @pytest.mark.parametrize("size", [3, 8])
+@pytest.mark.slow
 def test_free_space_lattice_agrees_with_the_walls(size) -> None:
     params = small_params(size)
     lattice = planning_grid(params)
@@ -340,6 +341,7 @@ def test_lattice_oracle_equals_an_independent_dijkstra() -> None:
     assert np.isfinite(D).sum() > 8 * 100  # most of the maze reaches the goal
 
 
+@pytest.mark.slow  # make test: the lattice oracle against Dijkstra, and the calvin-3d smoke trains on the expert's data
 def test_expert_reaches_the_target_with_the_lattice_optimal_cost() -> None:
     params = small_params(3)
     data = make_dataset(0, 8, size=3, batch_size=8, **SMALL)
@@ -365,6 +367,7 @@ def test_expert_reaches_the_target_in_8x8_mazes() -> None:
     assert data.success.all(), data.success
 
 
+@pytest.mark.slow
 def test_dataset_cache_is_keyed_by_what_changes_the_data(tmp_path) -> None:
     # batch_size 8 pads to the chunk size of the expert test: the same compiled program.
     a = load_or_make_dataset(3, 2, size=3, cache_dir=tmp_path, batch_size=8, **SMALL)
@@ -394,7 +397,8 @@ def test_make_and_check_env(size) -> None:
     testing.check_env(env, params, num_steps=12, batch=3, check_render=True)
 
 
-@pytest.mark.parametrize("size", [3, pytest.param(8, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("size", [3, 8])
+@pytest.mark.slow
 def test_default_make_works_with_the_default_camera(size) -> None:
     env, params = registry.make("Maze3D-v0", size=size)
     assert (params.width, params.height, params.rooms) == (80, 60, size)
@@ -403,6 +407,7 @@ def test_default_make_works_with_the_default_camera(size) -> None:
     assert obs["rgb"].shape == (60, 80, 3) and obs["depth"].shape == (60, 80) and obs["pose"].shape == (3,)
 
 
+@pytest.mark.slow
 def test_gymnasium_checker_passes() -> None:
     env = gymnasium.make("jaxplan/Maze3D-v0", num_levels=4, render_mode="rgb_array", **SMALL)
     with warnings.catch_warnings(record=True) as caught:

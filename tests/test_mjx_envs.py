@@ -295,6 +295,7 @@ def _cartpole_rollout(env, batch: int, steps: int, axis_name: str | None):
     return jax.jit(program)(jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_pooled_normalisation_over_the_vmapped_batch() -> None:
     """With ``axis_name`` every environment holds the statistics of all raw observations of
     the batch so far (across episode ends), and returns them normalised with those."""

@@ -444,7 +444,8 @@ def _sticky_legal_action(env: NavigationEnv, params, state, previous: jax.Array,
     return jnp.where(back_legal & (jax.random.uniform(k_stick) < 0.75), back, pick).astype(jnp.int32)
 
 
-@pytest.mark.parametrize("mode", [m if m == PARTIALLY_OBSERVABLE else pytest.param(m, marks=pytest.mark.slow) for m in MODES])
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.slow
 def test_auto_reset_keeping_the_repeat_buffers_gives_the_fresh_resets_episodes(mode: str) -> None:
     """``AutoReset`` resets through ``reset_reusing`` (the finished episode's "repeat"
     buffers stay); its lazy form resets through ``reset`` (fresh buffers). Long vmapped
@@ -484,6 +485,7 @@ def test_repeat_rule_is_the_default(mode: str) -> None:
     assert params.loop_rule == "repeat" and params.loop_detection
 
 
+@pytest.mark.slow
 def test_unknown_loop_rule_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="loop_rule"):
         one_level(ENVS[FULLY_OBSERVABLE], corridor(), (1, 1), (1, 7), loop_rule="cycle")
@@ -495,6 +497,7 @@ def test_unknown_loop_rule_is_a_config_error() -> None:
         env.reset(KEY, params)
 
 
+@pytest.mark.slow
 def test_unknown_visibility_rule_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="visibility rule 'cone'; allowed: ray, shadow"):
         one_level(ENVS[PARTIALLY_OBSERVABLE], corridor(), (1, 1), (1, 7), visibility="cone")
@@ -512,6 +515,7 @@ def test_unknown_visibility_rule_is_a_config_error() -> None:
 
 
 @pytest.mark.parametrize("rule", ["shadow", "ray"])
+@pytest.mark.slow
 def test_seen_map_follows_the_visibility_rule(rule: str) -> None:
     """The first observation of a partially observable episode is the start's visible window
     under the chosen rule (and the two rules differ on this level)."""
@@ -614,6 +618,7 @@ def test_loop_flag_is_a_repeated_observation(seed: int, mode: str) -> None:
 
 @settings(deadline=None, max_examples=10)
 @given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from(MODES))
+@pytest.mark.slow
 def test_repeat_flag_matches_the_reference_check(seed: int, mode: str) -> None:
     """Independent reference: with legal actions only (biased to go back and forth, so
     cycles happen), the episode ends exactly when the reference's check_repeat on the pose
@@ -634,6 +639,7 @@ def test_repeat_flag_matches_the_reference_check(seed: int, mode: str) -> None:
 
 @settings(deadline=None, max_examples=10)
 @given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from([PARTIALLY_OBSERVABLE, EMBODIED]))
+@pytest.mark.slow
 def test_seen_map_accumulates_visible_windows(seed: int, mode: str) -> None:
     """seen_t = OR of visible_window over the positions so far: it only grows, the channels
     split it into walls and free cells, and the target bit stays on once seen."""

@@ -167,6 +167,7 @@ def test_follow_policy_matches_a_step_by_step_rollout(grids8):
                     np.testing.assert_allclose(paths.cost[r, c], cost, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_path_metrics_of_the_optimal_policy_and_of_a_policy_that_never_moves(grids8):
     walls, goal = grids8.walls[0], grids8.target[0]
     dist, limit = obstacle_grid.map_facts(walls, goal)
@@ -217,6 +218,7 @@ def test_gridworld_suite_options_are_checked():
     assert (o["iterations"], o["clip_norm"], o["learning_rate"]) == (20, 40.0, 0.001)
 
 
+@pytest.mark.slow  # the vin-gridworld smoke preset trains through it
 def test_one_call_per_map_loss_is_the_mean_per_sample_cross_entropy(grids8):
     """The loss at every demonstrated pose from one planner call per map equals Tamar et
     al.'s per-sample loss: the mean over (map, demonstration, step) of -log softmax of the 8

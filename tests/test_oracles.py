@@ -184,6 +184,7 @@ def test_embodied_lengths_match_dijkstra(allow_backward):
         _assert_lengths_equal(ours, dijkstra_embodied(walls, target, allow_backward))
 
 
+@pytest.mark.slow
 def test_embodied_lengths_vmap_over_mazes():
     mazes = _mazes(3)
     targets = np.array([[1, 1], [13, 13], [7, 5]])
@@ -216,6 +217,7 @@ def _check_2d_expert(walls, start, target, traj, max_len):
     assert (actions[length:] == 8).all() and (poses[length:] == target).all()  # padding
 
 
+@pytest.mark.slow
 def test_2d_experts_follow_shortest_paths():
     keys = jax.random.split(jax.random.PRNGKey(6), 8)
     walls = _mazes(8)
@@ -238,6 +240,7 @@ def _open_room(size: int = 15) -> np.ndarray:
     return walls
 
 
+@pytest.mark.slow
 def test_2d_expert_breaks_ties_at_random():
     """Open room, displacement (3, 6): 20 optimal orders of 3 diagonal + 3 straight moves."""
     walls = _open_room()

@@ -130,7 +130,7 @@ def test_kernel_matches_numpy_backup_2d_and_3d(seed, K):
     np.testing.assert_allclose(Q3, Q3r, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("embodied", [False, True])
+@pytest.mark.parametrize("embodied", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_calvin_scores_match_the_thesis_equations(embodied):
     """Availability threshold, softmax(10 W) motion, R(s, a), N_done = 0 and K backups."""
     A_ = grid.NUM_EMBODIED_ACTIONS if embodied else grid.NUM_ACTIONS
@@ -164,7 +164,7 @@ def test_calvin_scores_match_the_thesis_equations(embodied):
 
 
 # 2D CALVIN learns in three smoke presets of make test, which needs its gradients.
-@pytest.mark.parametrize("algorithm, embodied", [pytest.param("calvin", False, marks=pytest.mark.slow), ("calvin", True),
+@pytest.mark.parametrize("algorithm, embodied", [pytest.param("calvin", False, marks=pytest.mark.slow), pytest.param("calvin", True, marks=pytest.mark.slow),
                                                  pytest.param("vin", True, marks=pytest.mark.slow), ("gppn", False)])
 def test_gradients_flow_through_the_planning_loop(algorithm, embodied):
     """Finite, non-zero gradients of L_Q alone reach the parameters that act only inside
@@ -264,7 +264,8 @@ def small_datasets():
     return {"fully-observable": flat, "partially-observable": flat, "embodied": embodied}
 
 
-@pytest.mark.parametrize("mode", ["fully-observable", "partially-observable", "embodied"])
+@pytest.mark.xdist_group("small_datasets")  # one worker builds the fixture
+@pytest.mark.parametrize("mode", ["fully-observable", pytest.param("partially-observable", marks=pytest.mark.slow), "embodied"])
 def test_samples_are_the_environment_observations_along_the_expert_path(mode, small_datasets):
     ds = small_datasets[mode]
     env = NavigationEnv(mode)
@@ -368,6 +369,7 @@ def oracle_params(embodied: bool, wall_channel: int, target_channel: int, channe
     return {"params": jax.tree_util.tree_map(jnp.asarray, params)}, U
 
 
+@pytest.mark.slow
 def test_calvin_with_true_model_reaches_the_target_from_every_start():
     """P = true moves, A = true legal moves, reward at the target: CALVIN's greedy rollouts
     (replanning each step, warm-started) succeed on every maze from every free cell."""
@@ -402,7 +404,8 @@ def test_calvin_with_true_model_reaches_the_target_from_every_start():
     assert float(spl.min()) > 0.99
 
 
-@pytest.mark.parametrize("mode", ["partially-observable", pytest.param("embodied", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["partially-observable", "embodied"])
 def test_rollout_pool_ends_every_episode_as_separate_rollouts_do(mode):
     """An untrained planner fails in assorted ways (illegal moves, loops, time limits); the
     pooled rollouts reproduce every episode of the one-level-per-episode rollouts."""
@@ -431,6 +434,7 @@ def test_rollout_pool_ends_every_episode_as_separate_rollouts_do(mode):
     assert len(set(np.asarray(ro.steps).tolist())) > 1
 
 
+@pytest.mark.slow
 def test_embodied_calvin_with_true_model_follows_shortest_pose_paths():
     """The 3D (orientation x cell) backup with the true embodied model: the greedy policy of
     one plan on the full map reaches the goal cell from every pose with the fewest actions."""
@@ -492,7 +496,7 @@ def test_success_and_spl():
     np.testing.assert_allclose(success_and_spl(at_target, jnp.zeros(3))[1], [1.0, 1.0, 0.0])
 
 
-@pytest.mark.parametrize("kernel_size,channels_out", [(9, 1), pytest.param(7, 1, marks=pytest.mark.slow), (5, 3),
+@pytest.mark.parametrize("kernel_size,channels_out", [(9, 1), pytest.param(7, 1, marks=pytest.mark.slow), pytest.param(5, 3, marks=pytest.mark.slow),
                                                        pytest.param(9, 2, marks=pytest.mark.slow)])
 def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out):
     """The planners' conv2d (shifted slices; for large one-output kernels, channels first
@@ -515,7 +519,7 @@ def test_conv2d_and_its_gradient_match_lax_convolution(kernel_size, channels_out
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("kernel_size,channels_in,channels_out", [(3, 3, 16), (1, 16, 10), pytest.param(3, 5, 1, marks=pytest.mark.slow),
+@pytest.mark.parametrize("kernel_size,channels_in,channels_out", [pytest.param(3, 3, 16, marks=pytest.mark.slow), (1, 16, 10), pytest.param(3, 5, 1, marks=pytest.mark.slow),
                                                                    pytest.param(5, 2, 3, marks=pytest.mark.slow)])
 def test_patch_conv_matches_flax_conv_in_parameters_values_and_gradients(kernel_size, channels_in, channels_out):
     """models.Conv (one matrix product over patches) draws the same parameters as

@@ -79,6 +79,7 @@ def _tiny_config(**kw):
     return tr.PlannerConfig(**base)
 
 
+@pytest.mark.slow  # make test: sweeps resume (test_runner)
 def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_data, tmp_path):
     train, val, _ = small_data
     config = _tiny_config(algorithm="vin", epochs=1, vin_q_channels=4).resolved()
@@ -178,7 +179,7 @@ def tiny_suite_options(small_data, monkeypatch):
                 rollout_batch=4)
 
 
-@pytest.mark.slow  # make test: checkpoints resume exactly (above) and sweeps resume (test_runner)
+@pytest.mark.slow  # make test: sweeps resume (test_runner)
 def test_run_configuration_resumes_after_a_kill(tmp_path, tiny_suite_options):
     options = tiny_suite_options
     cfg = Configuration("calvin-2d", "test", "vin", "fully-observable", "standard", (0, 1), options)
@@ -255,6 +256,7 @@ def test_options_are_checked():
     assert config.loss_terms == ("lq", "la") and config.loss == "reweighted" and config.iterations == 60
 
 
+@pytest.mark.slow
 def test_visibility_option_reaches_the_training_maps():
     """``visibility`` (a suite option) selects the view rule of the partially observable
     maps the planners train on; a bad value is a one-line ConfigError."""
@@ -275,9 +277,8 @@ def test_visibility_option_reaches_the_training_maps():
     assert not np.array_equal(maps["ray"], maps["shadow"])
 
 
-# The reweighted case is the same sum with other pose weights (its time-step loss is checked
-# against numpy in tests/test_planners.py): make test-all.
-@pytest.mark.parametrize("loss", ["standard", pytest.param("reweighted", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("loss", ["standard", "reweighted"])
+@pytest.mark.slow  # the calvin-2d smoke preset trains with episode batches
 def test_an_episode_batch_takes_the_loss_of_all_its_time_step_samples(small_data, loss):
     """``batching = "episode"``: one planner call per fully observable episode, with the
     loss of every one of its time steps. Times the samples it holds, an episode batch's
@@ -297,6 +298,7 @@ def test_an_episode_batch_takes_the_loss_of_all_its_time_step_samples(small_data
     assert float(by_episode["lp"]) > 0 and float(by_episode["la"]) > 0
 
 
+@pytest.mark.slow
 def test_episode_batches_cover_the_epoch_with_about_batch_size_samples(small_data):
     train, val, _ = small_data
     config = _tiny_config(batching="episode", batch_size=40, epochs=1).resolved()

@@ -168,6 +168,7 @@ def test_curves_csv_is_every_curve_point_in_long_format(folder):
     assert len(rows) == expected > 0
 
 
+@pytest.mark.slow
 def test_stale_files_are_the_suites_code_changed_since_the_runs_commit():
     import subprocess
 

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from benchmarks import seed_spread
 
@@ -18,6 +19,7 @@ def test_summary_counts_failures_and_disjoint_five_seed_means() -> None:
     assert s["five_seed_means"] == [440.0, 500.0] and s["five_seed_means_at_or_above_threshold"] == 1
 
 
+@pytest.mark.slow
 def test_cli_writes_per_seed_returns_and_rejects_bad_input(tmp_path: Path, capsys) -> None:
     assert seed_spread.main(["ppo", "cartpole", "--seeds", "3", "--threshold", "1", "--out", str(tmp_path)]) == 2
     assert not any(tmp_path.iterdir())

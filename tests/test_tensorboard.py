@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from tensorboardX.proto import event_pb2
 
 from conftest import REPO, cli_env
@@ -29,6 +30,7 @@ def read_events(path: Path):
     return out
 
 
+@pytest.mark.slow
 def test_tensorboard_runs_hold_every_curves_csv_point(tmp_path):
     folder = tmp_path / "soap-classic"
     folder.mkdir()

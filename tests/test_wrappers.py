@@ -136,6 +136,7 @@ def test_auto_reset_starts_fresh_episodes_on_the_corridor() -> None:
     assert goals.any() and not goals.all()
 
 
+@pytest.mark.slow
 def test_stepping_never_generates_levels_and_lazy_agrees() -> None:
     GENERATOR_CALLS["count"] = 0
     env = BankEnv()
@@ -163,8 +164,8 @@ def _select_path(env: Environment) -> Environment:
 @pytest.mark.parametrize(
     "name, kwargs",
     [
-        ("Maze-v0", {}),
-        ("MazePartial-v0", {}),
+        pytest.param("Maze-v0", {}, marks=pytest.mark.slow),
+        pytest.param("MazePartial-v0", {}, marks=pytest.mark.slow),
         pytest.param("MazeEmbodied-v0", {}, marks=pytest.mark.slow),  # its view is the partial maze's, above
         ("Corridor-v0", {"length": 3}),
         ("CartPole-v1", {}),
@@ -340,6 +341,7 @@ def test_proxy_is_safe_before_init_and_for_dunders() -> None:
         blank.env
 
 
+@pytest.mark.slow
 def test_reset_reusing_reaches_the_environment_through_wrappers_that_keep_its_reset() -> None:
     """A wrapper that keeps the inner ``reset`` (so the inner state) forwards
     ``reset_reusing``, so buffer reuse survives it under ``AutoReset``; one with its own
@@ -439,6 +441,7 @@ def test_check_env_catches_a_step_that_reads_the_key_it_says_it_ignores() -> Non
         check_env(env, env.default_params, num_steps=5, batch=2)
 
 
+@pytest.mark.slow
 def test_check_env_catches_a_reset_reusing_that_keeps_what_the_episode_reads() -> None:
     class StickyCorridor(Corridor):
         def reset_reusing(self, key, state, params):  # wrongly keeps the goal side
