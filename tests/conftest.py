@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -18,10 +19,24 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 sys.path.insert(0, str(TESTS))
 
 
+SMOKE = "tests/test_smoke_benchmarks.py::test_smoke_preset_runs_and_meets_thresholds"
+# Among the smoke runs: calvin-3d, the longest by far, first; calvin-collisions, which trains
+# calvin-2d's smoke configuration again, last, so that it finds calvin-2d's compiled programs
+# in the persistent cache instead of compiling them beside it.
+SMOKE_ORDER = {"calvin-3d": -1, "calvin-collisions": 1}
+
+
+def _order(item: pytest.Item) -> tuple[int, int]:
+    if not item.nodeid.startswith("tests/test_smoke_benchmarks.py::"):
+        return (1, 0)
+    suite = item.nodeid[len(SMOKE) + 1:-1] if item.nodeid.startswith(SMOKE + "[") else ""
+    return (0, SMOKE_ORDER.get(suite, 0))
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The CLI smoke runs are the longest tests: they go first, so that the test workers end
     on short tests instead of one worker finishing a long run while the other waits."""
-    items.sort(key=lambda item: not item.nodeid.startswith("tests/test_smoke_benchmarks.py::"))
+    items.sort(key=_order)
 
 
 def fixture_suite_text(module: str = "suite_fixture", seeds: int = 2, steps: int = 10) -> str:
@@ -62,3 +77,19 @@ def cli_env(**extra: str) -> dict[str, str]:
     env["JAX_PLATFORMS"] = "cpu"
     env.update(extra)
     return env
+
+
+def cli_here(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
+    """``jaxplan.cli.main`` in the test process (bad-input cases need no interpreter of their
+    own): its exit status, argparse's included, and what it wrote to stdout and stderr."""
+    from jaxplan import cli
+
+    previous = signal.getsignal(signal.SIGTERM)  # main() installs its own SIGTERM handler
+    try:
+        status = cli.main(list(args))
+    except SystemExit as e:
+        status = e.code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    out = capsys.readouterr()
+    return status, out.out, out.err

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, cli_env, fixture_suite_text
+from conftest import REPO, cli_env, cli_here, fixture_suite_text
 from jaxplan.cli import _seed_list
 from jaxplan.errors import UserError
 from jaxplan.runner import report
@@ -115,14 +115,14 @@ BAD = {"no results.json": "has no results.json", "not a folder": "is not a resul
 
 
 @pytest.mark.parametrize("case", sorted(BAD))
-def test_report_bad_input_exit_2_nothing_written(case, tmp_path):
+def test_report_bad_input_exit_2_nothing_written(case, tmp_path, capsys):
     args = _bad(tmp_path, case)
     before = _files(tmp_path)
-    r = _cli("report", *args)
-    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and BAD[case] in lines[0], r.stderr
-    assert r.stdout == "" and _files(tmp_path) == before
+    status, stdout, stderr = cli_here(capsys, "report", *args)
+    assert status == 2, (status, stdout, stderr)
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and BAD[case] in lines[0], stderr
+    assert stdout == "" and _files(tmp_path) == before
 
 
 def test_old_results_without_newer_fields_render(tmp_path):
