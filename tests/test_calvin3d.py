@@ -143,7 +143,7 @@ def test_epoch_runner_gives_the_numbers_of_the_pure_epoch(tiny):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("window", [0, 3])
+@pytest.mark.parametrize("window", [pytest.param(0, marks=pytest.mark.slow), 3])
 def test_rollout_memory_equals_pooling_the_last_frames(window):
     """The rollout's running sums, the frame leaving the window subtracted, equal the
     pooling of the frames 0..t (the last W of them) at every t."""

@@ -64,7 +64,7 @@ class _Tally(Environment):
         return Discrete(5)
 
 
-@pytest.mark.parametrize("steps", [3, DRAW_BLOCK, 2 * DRAW_BLOCK + 9])
+@pytest.mark.parametrize("steps", [3, DRAW_BLOCK, pytest.param(2 * DRAW_BLOCK + 9, marks=pytest.mark.slow)])
 def test_rollout_takes_every_step_once(steps: int) -> None:
     """With the draws made DRAW_BLOCK steps at a time (and a last partial block), every
     step of every env is taken once: one episode end per 7 steps of each env, and the

@@ -163,6 +163,7 @@ def test_gymnasium_env_seeding_and_render() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_module_prefixed_id_needs_no_import() -> None:
     code = (
         "import gymnasium; e = gymnasium.make('envs.gym_adapter:jaxplan/Corridor-v0', length=2); "

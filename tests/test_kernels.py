@@ -214,6 +214,7 @@ def test_batched_and_vmapped_forms_match_single_problems(O):
     close(jnp.moveaxis(Qb, -1, 0), Qs)
 
 
+@pytest.mark.slow
 def test_batched_per_sample_motion_and_gamma():
     B = 3
     rng = np.random.default_rng(5)
@@ -306,7 +307,8 @@ def test_ties_take_the_first_maximising_action():
     np.testing.assert_allclose(np.asarray(g_kernel[2][2]), np.asarray(weights[2]), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("O,K", [(None, 2), pytest.param(None, 9, marks=pytest.mark.slow), pytest.param(2, 6, marks=pytest.mark.slow)])
+@pytest.mark.slow  # make test: the native reverse pass gives the same numbers under both strategies
+@pytest.mark.parametrize("O,K", [(None, 2), (None, 9), (2, 6)])
 def test_memory_strategies_give_identical_numbers(O, K):
     """K - 1 = 8 backups in segments of 3 (2 full + remainder 2), 5 (2 + 1), 1 (1 + 0)."""
     motion, available, reward = problem(9, A=4, H=5, W=6, O=O)

@@ -153,6 +153,7 @@ def test_wilson_is_uniform_over_spanning_trees(h=3, w=3, samples=9600):
     assert p > 1e-3, (p, observed.min(), observed.max())
 
 
+@pytest.mark.slow
 def test_obstacle_map_has_a_border_and_bounded_rectangles():
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
     maps = np.asarray(jax.vmap(lambda k: obstacle_map(k, 16, 12, 5, 3))(keys))

@@ -420,6 +420,7 @@ def test_gymnasium_checker_passes() -> None:
     env.close()
 
 
+@pytest.mark.slow  # make test: check_env's determinism check
 def test_same_seed_same_frames() -> None:
     env, params = registry.make("Maze3D-v0", num_levels=4, **SMALL)
     run = jax.jit(lambda k: _frames(env, params, k))

@@ -672,6 +672,7 @@ def test_seen_map_accumulates_visible_windows(seed: int, mode: str) -> None:
 
 
 @pytest.mark.parametrize("mode", MODES)
+@pytest.mark.slow  # make test: check_env's recompilation check
 def test_jit_vmap_and_no_recompilation(mode: str) -> None:
     rng = np.random.default_rng(5)
     env = ENVS[mode]

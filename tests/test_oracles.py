@@ -136,6 +136,7 @@ spl_embodied = jax.jit(grid.embodied_shortest_path_lengths, static_argnames=("al
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), anywhere=st.booleans())
+@pytest.mark.slow
 def test_shortest_paths_match_dijkstra_on_random_maps(seed, anywhere):
     """Random 9x9 maps (isolated pockets: unreachable cells); target anywhere incl. walls."""
     walls = _random_map(seed)

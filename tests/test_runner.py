@@ -6,7 +6,6 @@ import csv
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -17,8 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import cli_env, fixture_suite_text
-from jaxplan import cli
+from conftest import cli_env, cli_here, fixture_suite_text
 from jaxplan.runner import results as res
 from jaxplan.runner.bench import run_suite
 from jaxplan.runner.watchdog import IdleWatchdog
@@ -38,19 +36,6 @@ def _run(suite_file: Path, out: Path, **kw) -> dict:
 def _cli(*args: str, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "jaxplan", *args], capture_output=True, text=True,
                           env=cli_env(**env), timeout=300)
-
-
-def _cli_here(capsys, *args: str) -> tuple[int, str]:
-    """``jaxplan.cli.main`` in this process (the bad-input cases need no interpreter of their
-    own): its exit status, argparse's included, and what it wrote to stderr."""
-    previous = signal.getsignal(signal.SIGTERM)  # main() installs its own SIGTERM handler
-    try:
-        status = cli.main(list(args))
-    except SystemExit as e:
-        status = e.code
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    return status, capsys.readouterr().err
 
 
 def test_results_files_have_schema_and_provenance(suite_file, tmp_path):
@@ -156,10 +141,11 @@ def test_idle_watchdog_waits_through_busy_stretches_and_fires_once_idle():
 
 
 @pytest.mark.parametrize("value", ["soon", "-1", "nan"])
-def test_a_bad_idle_limit_is_one_line_and_writes_nothing(suite_file, tmp_path, value):
-    r = _cli("bench", str(suite_file), "--out", str(tmp_path / "out"), JAXPLAN_IDLE_LIMIT=value)
-    assert r.returncode == 2
-    assert r.stderr.strip().count("\n") == 0 and "JAXPLAN_IDLE_LIMIT must be a number of seconds" in r.stderr
+def test_a_bad_idle_limit_is_one_line_and_writes_nothing(suite_file, tmp_path, value, monkeypatch, capsys):
+    monkeypatch.setenv("JAXPLAN_IDLE_LIMIT", value)
+    status, _, stderr = cli_here(capsys, "bench", str(suite_file), "--out", str(tmp_path / "out"))
+    assert status == 2
+    assert stderr.strip().count("\n") == 0 and "JAXPLAN_IDLE_LIMIT must be a number of seconds" in stderr
     assert not (tmp_path / "out").exists()
 
 
@@ -343,7 +329,7 @@ def test_bad_suite_files_exit_2_with_one_line(case, tmp_path, capsys):
     text, expected = BAD_SUITES[case]
     p = tmp_path / "fixture.toml"
     p.write_text(text)
-    status, stderr = _cli_here(capsys, "bench", str(p), "--out", str(tmp_path / "out"))
+    status, _, stderr = cli_here(capsys, "bench", str(p), "--out", str(tmp_path / "out"))
     assert status == 2, (status, stderr)
     err = stderr.strip().splitlines()
     assert err[-1].startswith("jaxplan: error:") and expected in err[-1], stderr
@@ -373,7 +359,7 @@ def test_a_bad_suite_file_ends_the_jaxplan_process_with_status_2_and_no_tracebac
     ([], "required"),
 ])
 def test_cli_bad_input_exit_2(args, expected, capsys):
-    status, stderr = _cli_here(capsys, *args)
+    status, _, stderr = cli_here(capsys, *args)
     assert status == 2
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("jaxplan: error:") and expected in lines[0], stderr
