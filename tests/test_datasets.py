@@ -165,7 +165,7 @@ def test_work_pool_schedule_does_not_change_the_tasks(small_dataset):
     np.testing.assert_array_equal(target, small_dataset.target)
 
 
-@pytest.mark.slow  # make test: the thesis setting of sample_tasks, 2D and embodied, above
+@pytest.mark.slow  # make test: the thesis setting of sample_tasks (2D), above
 def test_make_dataset_thesis_size_2d_and_embodied(tasks_2d):
     ds = datasets.make_dataset(0, 16)
     assert ds.walls.shape == (16, 15, 15) and ds.poses.shape[-1] == 2
