@@ -53,7 +53,8 @@ constexpr int kMaxActions = 64;  // VIN runs its 40 q channels as actions
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 constexpr int kTables = 8;       // permute tables for a shared kernel: up to 8 kLanes actions
 
-struct Problem {
+// Accumulators: gV (H, W, B), accR and accG (A, H, W, B), accP (A, D, B), in/out.
+struct Problem : Accumulators {
   int64_t L, H, W, B, A, D, Bm, kh, kw, terminal;  // terminal: action without successor, or -1
   int64_t L0;           // backups [0, L0) have their inputs in early, [L0, L) in vs
   const float* early;   // (L0, H, W, B)
@@ -61,10 +62,6 @@ struct Problem {
   const float* reward;  // (A, H, W, B)
   const float* motion;  // (A, D, Bm)
   const float* coef;    // (A, H, W, B)
-  float* gV;            // (H, W, B)        in/out
-  float* accR;          // (A, H, W, B)     in/out
-  float* accG;          // (A, H, W, B)     in/out
-  float* accP;          // (A, D, B)        in/out
 };
 
 // The stored input of backup i (of the call's L, in the order they ran).
@@ -342,15 +339,8 @@ ffi::Error Reverse(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early, ffi::Buffe
   p.reward = reward.typed_data();
   p.motion = motion.typed_data();
   p.coef = coef.typed_data();
-  const Accumulators acc = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
-  p.gV = acc.gV;
-  p.accR = acc.accR;
-  p.accG = acc.accG;
-  p.accP = acc.accP;
-  if (p.L == 0) return ffi::Error::Success();
-
-  ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p](int64_t j) { RunBlockIndex(p, j); });
-  return ffi::Error::Success();
+  static_cast<Accumulators&>(p) = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
+  return RunLaneBlocks(pool, p, RunBlockIndex);
 }
 
 }  // namespace

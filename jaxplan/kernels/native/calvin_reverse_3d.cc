@@ -55,7 +55,8 @@ constexpr int kMaxOrientations = 16;
 constexpr int kMaxOffsets = 49;  // kernels up to 7x7
 constexpr int kMaxActions = kLanes;  // one permute table
 
-struct Problem {
+// Accumulators: gV (O, H, W, B), accR and accG (A, O, H, W, B), accP (A, O, O', D, B), in/out.
+struct Problem : Accumulators {
   int64_t L, H, W, B, A, O, D, kh, kw, terminal;  // terminal: action without successor, or -1
   int64_t L0;                  // backups [0, L0) have their inputs in early_*, [L0, L) in vs_*
   const float* early_v;        // (L0, O, H, W, B) inputs V
@@ -66,10 +67,6 @@ struct Problem {
   const float* vs_n;
   const float* coef;           // (A, O, H, W, B)
   const float* motion;         // (A, O, O', D), zero for the terminal action
-  float* gV;                   // (O, H, W, B)        in/out
-  float* accR;                 // (A, O, H, W, B)     in/out
-  float* accG;                 // (A, O, H, W, B)     in/out
-  float* accP;                 // (A, O, O', D, B)    in/out
 };
 
 template <typename T>
@@ -422,15 +419,8 @@ ffi::Error Reverse3D(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> early_v, ffi::B
   p.vs_n = vs_n.typed_data();
   p.coef = coef.typed_data();
   p.motion = motion.typed_data();
-  const Accumulators acc = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
-  p.gV = acc.gV;
-  p.accR = acc.accR;
-  p.accG = acc.accG;
-  p.accP = acc.accP;
-  if (p.L == 0) return ffi::Error::Success();
-
-  ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p](int64_t j) { RunBlockIndex(p, j); });
-  return ffi::Error::Success();
+  static_cast<Accumulators&>(p) = StartAccumulators(gv_in, accr_in, accg_in, accp_in, gv_out, accr_out, accg_out, accp_out);
+  return RunLaneBlocks(pool, p, RunBlockIndex);
 }
 
 }  // namespace

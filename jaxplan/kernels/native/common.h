@@ -148,6 +148,14 @@ inline Accumulators StartAccumulators(ffi::Buffer<ffi::F32> gv_in, ffi::Buffer<f
           StartFrom(accp_in, accp_out)};
 }
 
+// run(p, j) for every lane block j of a call with p.B lanes and p.L backups.
+template <typename P>
+ffi::Error RunLaneBlocks(ffi::ThreadPool& pool, const P& p, void (*run)(const P&, int64_t)) {
+  if (p.L == 0) return ffi::Error::Success();
+  ForEachBlock(pool, (p.B + kLanes - 1) / kLanes, [p, run](int64_t j) { run(p, j); });
+  return ffi::Error::Success();
+}
+
 // The tail of a reverse pass's FFI binding: gV, accR, accG, accP in, the motion kernel's
 // size and the terminal action as attributes, gV, accR, accG, accP out.
 template <typename Binding>
