@@ -23,6 +23,7 @@ oracle; a failing task is resampled).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import tempfile
@@ -331,6 +332,9 @@ def make_dataset(
     )
 
 
+_MAKE_DATASET_PARAMETERS = inspect.signature(make_dataset)  # load_or_make_dataset's options
+
+
 def dataset_statistics(dataset: Dataset, embodied: bool | None = None) -> dict[str, float]:
     """Mean/min/max transitions (done included) and the share of diagonal moves.
 
@@ -451,34 +455,29 @@ def load_dataset(path: str | os.PathLike) -> tuple[Dataset, dict]:
     return _from_arrays(arrays), meta
 
 
-def load_or_make_dataset(
-    seed: int,
-    num_mazes: int,
-    embodied: bool = False,
-    height_cells: int = MAZE_CELLS,
-    width_cells: int = MAZE_CELLS,
-    min_moves: int = MIN_EXPERT_MOVES,
-    max_len: int | None = None,
-    cache_dir: str | os.PathLike | None = None,
-    batch_size: int = DEFAULT_BATCH_SIZE,
-) -> Dataset:
-    """``make_dataset`` with an on-disk cache (``default_cache_dir()`` unless given).
+def load_or_make_dataset(seed: int, num_mazes: int, cache_dir: str | os.PathLike | None = None,
+                         **options) -> Dataset:
+    """``make_dataset(seed, num_mazes, **options)`` with an on-disk cache
+    (``default_cache_dir()`` unless given); ``options`` are ``make_dataset``'s keywords.
 
     The file is keyed by the parameters that define the data (not ``batch_size``),
     ``FORMAT_VERSION`` and ``generator_digest()``, and stores them and
     ``dataset_statistics`` as metadata.
     """
-    if max_len is None:
-        max_len = _default_max_len(height_cells, width_cells, embodied)
-    params = dict(
-        seed=int(seed), num_mazes=int(num_mazes), embodied=bool(embodied),
-        height_cells=int(height_cells), width_cells=int(width_cells),
-        min_moves=int(min_moves), max_len=int(max_len),
-    )
+    try:
+        call = _MAKE_DATASET_PARAMETERS.bind(seed, num_mazes, **options)
+    except TypeError as e:
+        raise TypeError(f"load_or_make_dataset: {e}") from None
+    call.apply_defaults()
+    args = dict(call.arguments)
+    batch_size = args.pop("batch_size")
+    if args["max_len"] is None:
+        args["max_len"] = _default_max_len(args["height_cells"], args["width_cells"], args["embodied"])
+    params = {name: (bool(v) if name == "embodied" else int(v)) for name, v in args.items()}
 
     def make() -> tuple[dict[str, np.ndarray], dict]:
         dataset = make_dataset(**params, batch_size=batch_size)
-        return _arrays(dataset), dataset_statistics(dataset, embodied)
+        return _arrays(dataset), dataset_statistics(dataset, params["embodied"])
 
     arrays = load_or_make_arrays(dataset_cache_path(cache_dir, **params), _cache_key(params), make)
     return _from_arrays(arrays)

@@ -265,3 +265,9 @@ def test_corrupt_cache_file_is_regenerated(tmp_path, small_dataset):
     path.write_bytes(b"not an npz file")
     _assert_same(datasets.load_or_make_dataset(0, 10, cache_dir=tmp_path, **SMALL, **BATCH), small_dataset)
     _assert_same(datasets.load_dataset(path)[0], small_dataset)
+
+
+def test_load_or_make_dataset_takes_make_datasets_keywords_only(tmp_path):
+    with pytest.raises(TypeError, match="load_or_make_dataset: .*bogus"):
+        datasets.load_or_make_dataset(0, 1, cache_dir=tmp_path, bogus=1)
+    assert not any(tmp_path.iterdir())
