@@ -27,15 +27,16 @@ SMOKE_ORDER = {"calvin-3d": -1, "calvin-collisions": 1}
 
 
 def _order(item: pytest.Item) -> tuple[int, int]:
-    if not item.nodeid.startswith("tests/test_smoke_benchmarks.py::"):
-        return (1, 0)
-    suite = item.nodeid[len(SMOKE) + 1:-1] if item.nodeid.startswith(SMOKE + "[") else ""
-    return (0, SMOKE_ORDER.get(suite, 0))
+    if item.nodeid.startswith("tests/test_smoke_benchmarks.py::"):
+        suite = item.nodeid[len(SMOKE) + 1:-1] if item.nodeid.startswith(SMOKE + "[") else ""
+        return (0, SMOKE_ORDER.get(suite, 0))
+    return (1 if item.get_closest_marker("xdist_group") else 2, 0)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The CLI smoke runs are the longest tests: they go first, so that the test workers end
-    on short tests instead of one worker finishing a long run while the other waits."""
+    """The longest units of work go first, so that the test workers end on short tests
+    instead of one worker finishing a long run while the other waits: the CLI smoke runs,
+    then the groups of tests that one worker runs together (``xdist_group``)."""
     items.sort(key=_order)
 
 
