@@ -19,7 +19,6 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 sys.path.insert(0, str(TESTS))
 
 
-SMOKE = "tests/test_smoke_benchmarks.py::test_smoke_preset_runs_and_meets_thresholds"
 # Among the smoke runs: calvin-3d, the longest by far, first; calvin-collisions, which trains
 # calvin-2d's smoke configuration again, last, so that it finds calvin-2d's compiled programs
 # in the persistent cache instead of compiling them beside it.
@@ -27,8 +26,8 @@ SMOKE_ORDER = {"calvin-3d": -1, "calvin-collisions": 1}
 
 
 def _order(item: pytest.Item) -> tuple[int, int]:
-    if item.nodeid.startswith("tests/test_smoke_benchmarks.py::"):
-        suite = item.nodeid[len(SMOKE) + 1:-1] if item.nodeid.startswith(SMOKE + "[") else ""
+    if item.path.name == "test_smoke_benchmarks.py":
+        suite = item.callspec.params.get("name") if hasattr(item, "callspec") else None
         return (0, SMOKE_ORDER.get(suite, 0))
     return (1 if item.get_closest_marker("xdist_group") else 2, 0)
 
