@@ -16,7 +16,11 @@ and optionally ``write_artifacts(records, out_dir, preset_name, options[, extras
 performance profile plots; default: the table metric per setting and variant) and
 ``validate_configuration(cfg)`` (raise ConfigError for bad options before anything runs).
 All but the last also run in ``jaxplan report`` (jaxplan.runner.report), from results.json
-alone, so they may use only the records, options and extras.
+alone, so they may use only the records, options and extras. A suite that saves its
+trained models (``jaxplan.runner.models``, into ``ctx.out_dir``) also defines
+``evaluate_saved(run_dir, label, *, cache_dir, episodes_seed) -> {"seeds", "metric",
+"values", "episodes"}`` and ``render_saved(run_dir, label, out_dir, *, cache_dir,
+episodes_seed) -> [paths written]`` (``jaxplan evaluate`` and ``jaxplan render``).
 
 ``run_configuration`` trains/measures one (algorithm, setting, variant) for all of
 ``cfg.seeds`` at once, normally through ``ctx.run_seeds(train, cfg.seeds,
