@@ -27,8 +27,8 @@ def test_memory_agents_solve_the_corridor_of_length_3(algorithm):
 @pytest.mark.parametrize("algorithm", ["ppoc", pytest.param("dac", marks=pytest.mark.slow)])  # DAC: it learns, below
 def test_option_critic_agents_run_end_to_end(algorithm):
     out = _train(algorithm, seeds=2, total_steps=1280)
-    for name, value in out.items():
-        assert np.all(np.isfinite(value)), name
+    for path, value in jax.tree_util.tree_flatten_with_path(out)[0]:  # the kept model's leaves too
+        assert np.all(np.isfinite(value)), jax.tree_util.keystr(path)
     assert np.all(np.abs(out["return"]) <= 1.0) and np.all(np.abs(out["greedy_return"]) <= 1.0)
     assert np.all(out["episodes"] == 1280 // 4)
     assert out["curve_return"].shape == (2, 20)

@@ -389,14 +389,35 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
     keep = np.unique(np.linspace(0, n_updates - 1, min(config.curve_points, n_updates)).round().astype(int))
     metrics = {
         "return": final.episodes.mean(),
-        "greedy_return": evaluate(final.params, jax.random.fold_in(final.key, 1), config, algorithm,
+        "greedy_return": evaluate(final.params, evaluation_key(final.key), config, algorithm,
                                   observation_stats(final.env_state, config)),
         "episodes": final.episodes.count,
         "curve_steps": jnp.asarray((keep + 1) * config.rollout_size, jnp.int32),
         "curve_return": history["curve_return"][keep],
     }
     metrics.update({f"final_{k}": v[-1] for k, v in history.items() if k != "curve_return"})
+    metrics["model"] = trained_model(final, config)
     return metrics
+
+
+def trained_model(final: UpdateCarry, config: TrainConfig) -> dict[str, Any]:
+    """What a run keeps of its agent (``jaxplan.runner.models``): the final parameters and
+    optimiser state, the observation statistics its evaluation normalises with (with
+    ``config.normalize_obs``) and the key ``train`` evaluates with (``evaluation_key``)."""
+    model = {"params": final.params, "opt_state": final.opt_state, "key": jax.random.key_data(final.key)}
+    if config.normalize_obs:
+        model["obs_stats"] = observation_stats(final.env_state, config)
+    return model
+
+
+def evaluation_key(key: jax.Array) -> jax.Array:
+    """The key of ``train``'s greedy evaluation, from the run's final key."""
+    return jax.random.fold_in(key, 1)
+
+
+def evaluation_env(config: TrainConfig) -> tuple[Any, Any]:
+    """(env, params) of the greedy evaluation: ``config.eval_env_kwargs``'s where set."""
+    return make_env(config if config.eval_env_kwargs is None else config.replace(env_kwargs=tuple(config.eval_env_kwargs)))
 
 
 def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Algorithm,
@@ -406,11 +427,18 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
     With ``config.normalize_obs`` the observations are normalised by ``obs_stats``, the
     training run's final statistics, frozen. The environment is ``config.eval_env_kwargs``'s
     where set (e.g. levels not trained on)."""
-    env, env_params = make_env(config if config.eval_env_kwargs is None
-                               else config.replace(env_kwargs=tuple(config.eval_env_kwargs)))
+    return greedy_episodes(params, key, config, algorithm, obs_stats)[0].mean()
+
+
+def greedy_episodes(params: Params, key: jax.Array, config: TrainConfig, algorithm: Algorithm,
+                    obs_stats: Any = None, envs: int | None = None) -> tuple[jax.Array, Any, jax.Array]:
+    """``evaluate``'s episodes, ``envs`` of them (default ``config.eval_envs``): (return
+    (E,), the states of ``evaluation_env`` before each step (steps, E, ...), alive (steps,
+    E): the episode had not ended before that step)."""
+    env, env_params = evaluation_env(config)
     spec = ActionSpec.from_space(env.action_space(env_params))
     preprocess, _ = observation_input(env.observation_space(env_params), config.network)
-    E = config.eval_envs
+    E = config.eval_envs if envs is None else envs
     steps = config.eval_steps or int(env_params.max_steps)
     k_reset, k_steps = jax.random.split(key)
     if config.normalize_obs:
@@ -425,6 +453,7 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
 
     def body(carry, k):
         obs, state, memory, alive, total = carry
+        before = (state.env_state if config.normalize_obs else state, alive)
         k_act, k_env = jax.random.split(k)
         action, memory, _ = act(memory, jax.vmap(preprocess)(obs), jax.random.split(k_act, E))
         obs, state, reward, terminated, truncated, _ = env_step(
@@ -432,8 +461,8 @@ def evaluate(params: Params, key: jax.Array, config: TrainConfig, algorithm: Alg
         )
         total = total + jnp.where(alive, reward, 0.0)
         alive = alive & ~(terminated | truncated)
-        return (obs, state, memory, alive, total), None
+        return (obs, state, memory, alive, total), before
 
     init = (obs, state, memory, jnp.ones((E,), bool), jnp.zeros((E,), jnp.float32))
-    (_, _, _, _, total), _ = jax.lax.scan(body, init, jax.random.split(k_steps, steps))
-    return total.mean()
+    (_, _, _, _, total), (states, alive) = jax.lax.scan(body, init, jax.random.split(k_steps, steps))
+    return total, states, alive

@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from jaxplan.agents.config import ALGORITHMS, MUJOCO_TASKS, SETTINGS, TrainConfig, setting_config  # noqa: F401 (the runner reads SETTINGS)
+from jaxplan.agents import saved
 from jaxplan.agents.train import make_train
 from jaxplan.errors import ConfigError
 from jaxplan.runner import report, stats
@@ -70,6 +71,25 @@ def training_config(algorithm: str, setting: str, options: Mapping[str, Any], va
     return config.replace(total_steps=steps).validate()
 
 
+def config_of(cfg: Configuration) -> TrainConfig:
+    """The training config of a configuration of this suite."""
+    return training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
+
+
+def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed: int | None = None) -> dict[str, Any]:
+    """``jaxplan evaluate``: the saved agents' greedy returns (``saved.evaluate_saved``);
+    nothing is read from ``cache_dir``."""
+    return saved.evaluate_saved(run_dir, label, config_of, episodes_seed)
+
+
+def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, episodes_seed: int | None = None) -> list[Path]:
+    """``jaxplan render``: an MP4 of one greedy episode of the first seed's saved agent."""
+    from jaxplan.runner.video import write_mp4
+
+    frames, _ = saved.episode_frames(run_dir, label, config_of, 0, episodes_seed)
+    return [write_mp4(Path(out_dir) / f"{label.replace('/', '__')}.mp4", frames)]
+
+
 def mujoco_backend(backend: Any) -> str:
     """The physics backend of a MuJoCo setting: ``backend`` or the machine's default."""
     from envs.mjx.base import BACKENDS, check_backend
@@ -91,7 +111,7 @@ def resume_options(cfg: Configuration) -> dict[str, Any]:
 
 def validate_configuration(cfg: Configuration) -> None:
     """Raise ConfigError for a bad (algorithm, variant) pair or option before anything runs."""
-    training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
+    config_of(cfg)
 
 
 RANDOM_EPISODES = 100
@@ -153,10 +173,11 @@ def random_returns(env_name: str, env_kwargs: tuple[tuple[str, Any], ...], seeds
 
 
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
-    config = training_config(cfg.algorithm, cfg.setting, cfg.options, cfg.variant)
+    config = config_of(cfg)
     ctx.progress(f"{cfg.label}: {config.n_updates} updates of {config.rollout_size} steps, {len(cfg.seeds)} seeds")
     run = ctx.run_seeds(make_train(config), cfg.seeds, seed_batch=cfg.seed_batch)
-    out = run.outputs
+    out = dict(run.outputs)
+    saved.keep(ctx.out_dir, cfg, out.pop("model"))
     randoms = random_returns(config.env, config.env_kwargs, tuple(int(x) for x in cfg.seeds))
     metrics = [
         {"return": float(out["return"][i]), "greedy_return": float(out["greedy_return"][i]),
