@@ -62,6 +62,7 @@ from envs.navigation import FULLY_OBSERVABLE, MODES
 from envs.visibility import VISIBILITY_RULES
 from jaxplan.code_digest import KERNEL_MODULES, NATIVE_SOURCES, source_digest
 from jaxplan.errors import ConfigError
+from jaxplan.planners import saved
 from jaxplan.planners import training as tr
 from jaxplan.planners.data import Samples, make_samples
 from jaxplan.planners.models import ALGORITHMS as _ALGORITHMS
@@ -333,15 +334,26 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         },
         # How the test episodes ended, all seeds together (envs.navigation FAILURE_NAMES).
         "episode_ends": {name: int(np.sum(np.asarray(ev.failure) == i)) for i, name in enumerate(_failure_names())},
-        "figure": _figure_data(config, test_levels, ev),
+        "figure": figure_data(config, test_levels, ev),
         # Which invocation (commit, dirty flag, machine) trained which epochs, resumed ones included.
         "training_segments": segments,
     }
+    saved.keep(ctx.out_dir, cfg, state)
     try:
         ckpt.unlink()
     except FileNotFoundError:
         pass
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=train_s + eval_s, extras=extras)
+
+
+def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed: int | None = None) -> dict[str, Any]:
+    """``jaxplan evaluate``: the saved planners' success (``saved.evaluate_saved``)."""
+    return saved.evaluate_saved(run_dir, label, cache_dir=cache_dir, episodes_seed=episodes_seed)
+
+
+def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, episodes_seed: int | None = None) -> list[Path]:
+    """``jaxplan render``: seed 0's maps and walk on the first test maze (``saved.render_saved``)."""
+    return saved.render_saved(run_dir, label, out_dir, cache_dir=cache_dir, episodes_seed=episodes_seed)
 
 
 def _failure_names() -> tuple[str, ...]:
@@ -350,7 +362,7 @@ def _failure_names() -> tuple[str, ...]:
     return FAILURE_NAMES
 
 
-def _figure_data(config: tr.PlannerConfig, test_levels: Any, ev: tr.Evaluation) -> dict[str, Any]:
+def figure_data(config: tr.PlannerConfig, test_levels: Any, ev: tr.Evaluation) -> dict[str, Any]:
     """The first test level, seed 0's rollout on it, and an expert path (JSON-ready)."""
     walls, start, target = (np.asarray(x[0]) for x in test_levels)
     first = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), ev.first)
