@@ -3,10 +3,14 @@
     jaxplan list
     jaxplan bench SUITE [SUITE ...] [--preset smoke|cpu|full] [--seeds N|A-B] [--out DIR] [--fresh]
     jaxplan report RESULTS [RESULTS_B] [--suite FILE]
+    jaxplan evaluate RUN [--config LABEL] [--episodes-seed S] [--suite FILE] [--cache DIR]
+    jaxplan render RUN [--config LABEL] [--out DIR] [--episodes-seed S] [--suite FILE] [--cache DIR]
 
 RESULTS is a results folder (results/SUITE[/SUBFOLDER]) or its results.json: ``report``
 rewrites its table.md and figures from results.json without running anything; with two,
 it prints their comparison, configuration by configuration (nothing is written).
+``evaluate`` and ``render`` load the models a run saved (RUN/models/, kept where the run
+ran: ``jaxplan.runner.models``) and evaluate them again or write a video of an episode.
 
 SUITE is a suite name (a file in benchmarks/), ``default`` (every default suite at its
 bench preset, what ``make bench`` runs), ``all``, or a path to a suite .toml file.
@@ -31,7 +35,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxplan", description="Benchmarks for differentiable planners and option-discovery RL.")
-    sub = p.add_subparsers(dest="command", metavar="{list,bench,report}")
+    sub = p.add_subparsers(dest="command", metavar="{list,bench,report,evaluate,render}")
     sub.required = True
     sub.add_parser("list", help="list suites and their presets")
     b = sub.add_parser("bench", help="run suites and write results tables")
@@ -49,6 +53,18 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("results", nargs="+", metavar="RESULTS", help="results folder or results.json (one, or two to compare)")
     r.add_argument("--suite", default=None, help="suite .toml file, for a suite that is not in benchmarks/")
     r.add_argument("--tensorboard", default=None, metavar="DIR", help="also write the learning curves as TensorBoard event files under DIR")
+    for name, text in (("evaluate", "evaluate a run's saved models again"),
+                       ("render", "write a video of one episode of a run's saved model")):
+        m = sub.add_parser(name, help=text)
+        m.add_argument("run", metavar="RUN", help="results folder of a run made on this machine (it holds models/)")
+        m.add_argument("--config", default=None, metavar="LABEL",
+                       help="one configuration, ALGORITHM/SETTING/VARIANT (default: every saved one)")
+        m.add_argument("--episodes-seed", default=None, metavar="S",
+                       help="fresh evaluation episodes drawn from seed S (default: the run's own episodes)")
+        m.add_argument("--suite", default=None, help="suite .toml file, for a suite that is not in benchmarks/")
+        m.add_argument("--cache", default=None, help="dataset cache the run used (default: $JAXPLAN_CACHE or ~/.cache/jaxplan)")
+        if name == "render":
+            m.add_argument("--out", default=None, metavar="DIR", help="folder for the videos (default: RUN/videos)")
     return p
 
 
@@ -185,6 +201,68 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _saved(args: argparse.Namespace) -> tuple[dict, object, Path, list[str], int | None]:
+    """(results document, suite, run folder, labels to use, episodes seed) of an
+    ``evaluate`` or ``render`` command, every input checked."""
+    from jaxplan.runner import report
+    from jaxplan.runner.models import saved_labels
+
+    seed = None
+    if args.episodes_seed is not None:
+        if not args.episodes_seed.isdigit():
+            raise UserError(f"--episodes-seed must be a non-negative integer, got {args.episodes_seed!r}")
+        seed = int(args.episodes_seed)
+    doc = report.load_results(args.run)
+    suite = report.suite_of(doc, args.suite)
+    if getattr(suite.module, f"{args.command}_saved", None) is None:
+        raise UserError(f"suite {suite.name} keeps no models to {args.command}")
+    run_dir = Path(doc["_path"]).parent
+    labels = saved_labels(run_dir)
+    if not labels:
+        raise UserError(f"{run_dir} has no saved models (jaxplan bench writes models/ where it runs; "
+                        "committed results do not carry them)")
+    if args.config is not None:
+        if args.config not in labels:
+            raise UserError(f"--config {args.config!r} has no saved model in {run_dir}; saved: {', '.join(labels)}")
+        labels = [args.config]
+    return doc, suite, run_dir, labels, seed
+
+
+def _cache(args: argparse.Namespace) -> Path:
+    from jaxplan.runner.bench import default_cache_dir
+
+    return Path(args.cache) if args.cache else default_cache_dir()
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    doc, suite, run_dir, labels, seed = _saved(args)
+    for label in labels:
+        out = suite.module.evaluate_saved(run_dir, label, episodes_seed=seed, cache_dir=_cache(args))
+        metric, values = out["metric"], out["values"]
+        recorded = {r["seed"]: r["metrics"].get(metric) for r in doc["records"]
+                    if f"{r['algorithm']}/{r['setting']}/{r['variant']}" == label}
+        line = (f"{label}: {metric} {sum(values) / len(values):.4f} over {len(values)} seeds, "
+                f"{out['episodes']} episodes each (" + ", ".join(f"seed {s}: {v:.4f}" for s, v in zip(out["seeds"], values)) + ")")
+        if seed is None and all(s in recorded for s in out["seeds"]):
+            same = all(recorded[s] == v for s, v in zip(out["seeds"], values))
+            line += "; the run's own episodes: " + ("equal to the recorded values" if same else
+                                                    "DIFFERENT from the recorded " + ", ".join(f"{recorded[s]:.4f}" for s in out["seeds"]))
+        print(line)
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    _, suite, run_dir, labels, seed = _saved(args)
+    out = Path(args.out) if args.out is not None else run_dir / "videos"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    for label in labels:
+        for path in suite.module.render_saved(run_dir, label, out, episodes_seed=seed, cache_dir=_cache(args)):
+            print(f"{label}: wrote {path}")
+    return 0
+
+
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -199,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_list()
         if args.command == "report":
             return cmd_report(args)
+        if args.command == "evaluate":
+            return cmd_evaluate(args)
+        if args.command == "render":
+            return cmd_render(args)
         return cmd_bench(args)
     except UserError as e:
         print(f"jaxplan: error: {e}", file=sys.stderr)
