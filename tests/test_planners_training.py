@@ -96,7 +96,7 @@ def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_
     single, m_single = jax.jit(lambda s: tr.train_epoch(s, config, train, val))(jax.tree_util.tree_map(lambda x: x[1], state))
     np.testing.assert_allclose(m_single.val_loss, m1.val_loss[1], rtol=1e-4)
     # Checkpoint round trip, then the next epoch equals the uninterrupted one.
-    path = tmp_path / "ckpt.npz"
+    path = tmp_path / "ckpt"
     segments = suite.add_segment(suite.add_segment([], {"started": "a"}, 1), {"started": "b"}, 2)
     assert suite.add_segment(segments, {"started": "b"}, 3) == [{"started": "a", "epochs": [1, 1]},
                                                                 {"started": "b", "epochs": [2, 3]}]
@@ -110,7 +110,7 @@ def test_same_seed_same_numbers_seeds_vmap_and_checkpoints_resume_exactly(small_
     for x, y in zip(jax.tree_util.tree_leaves(two_direct), jax.tree_util.tree_leaves(two_resumed)):
         np.testing.assert_array_equal(x, y)
     assert int(two_resumed.epoch[0]) == 2
-    assert suite.load_checkpoint(tmp_path / "missing.npz", state) is None
+    assert suite.load_checkpoint(tmp_path / "missing", state) is None
 
 
 @pytest.mark.slow

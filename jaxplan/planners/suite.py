@@ -46,8 +46,7 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -61,12 +60,13 @@ from envs.maze import embodied_expert_trajectory, expert_trajectory
 from envs.navigation import FULLY_OBSERVABLE, MODES
 from envs.visibility import VISIBILITY_RULES
 from jaxplan.code_digest import KERNEL_MODULES, NATIVE_SOURCES, source_digest
-from jaxplan.errors import ConfigError
+from jaxplan.errors import ConfigError, UserError
 from jaxplan.planners import saved
 from jaxplan.planners import training as tr
 from jaxplan.planners.data import Samples, make_samples
 from jaxplan.planners.models import ALGORITHMS as _ALGORITHMS
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+from jaxplan.runner.models import read_tree, write_tree
 from jaxplan.runner.seeds import first_seed_batch, map_seed_batches, seed_keys
 
 ALGORITHMS = _ALGORITHMS
@@ -76,7 +76,7 @@ LOSS_VARIANTS = {"standard": ("standard", ("lq", "lp", "la")), "reweighted": ("r
                  "lq+la": ("reweighted", ("lq", "la"))}
 VARIANTS = tuple(LOSS_VARIANTS)
 
-CHECKPOINT_VERSION = 2  # 2: VIN with the reference (PyTorch) initialisers and its q biases
+CHECKPOINT_VERSION = 3  # 2: VIN with the reference (PyTorch) initialisers and its q biases; 3: orbax folders
 # The code a training state depends on (models, losses, samples, environment, data splits,
 # kernels, dataset generator): its digest is part of the checkpoint key (jaxplan.code_digest).
 TRAINING_MODULES = tuple(sorted(set((
@@ -164,44 +164,33 @@ def checkpoint_path(cache_dir: Path, config: tr.PlannerConfig, data: Mapping[str
                       "datasets": datasets.FORMAT_VERSION, "code": source_digest(TRAINING_MODULES, NATIVE_SOURCES)},
                      sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
-    return Path(cache_dir) / "checkpoints" / "planners" / f"{config.algorithm}-{config.setting}-{digest}.npz"
+    return Path(cache_dir) / "checkpoints" / "planners" / f"{config.algorithm}-{config.setting}-{digest}"
 
 
 def save_checkpoint(path: Path, state: tr.TrainState, history: list[dict[str, list[float]]],
                     segments: Sequence[Mapping[str, Any]] = ()) -> None:
-    """The stacked state's leaves, the per-epoch history and the training segments (which
-    invocation ran which epochs: ``add_segment``), written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, history=np.array(json.dumps(history)), segments=np.array(json.dumps(list(segments))),
-                     **{f"leaf{i}": x for i, x in enumerate(leaves)})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """The stacked state, the per-epoch history and the training segments (which invocation
+    ran which epochs: ``add_segment``) as one ``jaxplan.runner.models.write_tree`` folder,
+    replaced whole."""
+    write_tree(path, state, {"history": history, "segments": list(segments)})
 
 
 def load_checkpoint(path: Path, template: tr.TrainState) -> tuple[tr.TrainState, list[dict[str, list[float]]],
                                                                   list[dict[str, Any]]] | None:
     """The saved state (shaped like ``template``), history and training segments, or None
-    if absent/unusable."""
+    if absent or not this state's."""
     if not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as f:
-            leaves, treedef = jax.tree_util.tree_flatten(template)
-            loaded = [f[f"leaf{i}"] for i in range(len(leaves))]
-            history = json.loads(str(f["history"]))
-            segments = json.loads(str(f["segments"]))
-    except (OSError, ValueError, KeyError):
+        state, meta = read_tree(path, template)
+    except UserError:
         return None
-    if any(a.shape != np.shape(b) for a, b in zip(loaded, leaves)):
-        return None
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in loaded]), history, segments
+    return jax.tree.map(jnp.asarray, state), meta["history"], meta["segments"]
+
+
+def remove_checkpoint(path: Path) -> None:
+    """Delete a finished configuration's checkpoint (``save_checkpoint``)."""
+    shutil.rmtree(path, ignore_errors=True)
 
 
 def resume(ctx: RunContext, path: Path, state: tr.TrainState) -> tuple[tr.TrainState, list, list]:
@@ -339,10 +328,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         "training_segments": segments,
     }
     saved.keep(ctx.out_dir, cfg, state)
-    try:
-        ckpt.unlink()
-    except FileNotFoundError:
-        pass
+    remove_checkpoint(ckpt)
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=train_s + eval_s, extras=extras)
 
 

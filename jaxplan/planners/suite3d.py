@@ -54,7 +54,7 @@ from jaxplan.planners import training3d as tr
 from jaxplan.planners.models import ALGORITHMS as PLANNERS
 from jaxplan.planners.navigator3d import BACKBONES
 from jaxplan.planners.suite import TRAINING_MODULES as TRAINING_MODULES_2D
-from jaxplan.planners.suite import add_segment, resume, save_checkpoint, timed_compile
+from jaxplan.planners.suite import add_segment, remove_checkpoint, resume, save_checkpoint, timed_compile
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 from jaxplan.runner.seeds import first_seed_batch, map_seed_batches, seed_keys
 
@@ -66,7 +66,7 @@ VARIANTS = BACKBONES  # the RL baselines run as "cnn" (their policy's torso)
 RL_OPTIONS = {"total_steps": 1_000_000, "n_envs": 16, "train_levels": 0, "test_mazes": 100,
               "image_width": 80, "image_height": 60}
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: orbax folders (suite.save_checkpoint)
 TRAINING_MODULES = tuple(sorted(set(TRAINING_MODULES_2D + (
     "jaxplan.planners.suite3d", "jaxplan.planners.training3d", "jaxplan.planners.navigator3d",
     "jaxplan.planners.lpn") + maze3d_expert.GENERATOR_MODULES)))
@@ -209,7 +209,7 @@ def checkpoint_path(cache_dir: Path, config: tr.Planner3DConfig, data: Mapping[s
                       "seeds": list(seeds), "seed_batch": width, "datasets": maze3d_expert.FORMAT_VERSION,
                       "code": source_digest(TRAINING_MODULES, NATIVE_SOURCES)}, sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
-    return Path(cache_dir) / "checkpoints" / "planners3d" / f"{config.algorithm}-{config.backbone}-{config.size}-{digest}.npz"
+    return Path(cache_dir) / "checkpoints" / "planners3d" / f"{config.algorithm}-{config.backbone}-{config.size}-{digest}"
 
 
 def random_success(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array) -> float:
@@ -313,10 +313,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         "figure": _figure_data(config, levels, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], ev.outcomes)),
         "motion": _forward_motion(config, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], state.best_params)),
     }
-    try:
-        ckpt.unlink()
-    except FileNotFoundError:
-        pass
+    remove_checkpoint(ckpt)
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=sum(epoch_seconds) + rollout_s,
                                extras=extras)
 

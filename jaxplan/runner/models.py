@@ -49,20 +49,21 @@ def model_dir(run_dir: Path, label: str) -> Path:
     return Path(run_dir) / MODELS / label.replace("/", "__")
 
 
-def save_models(run_dir: Path, label: str, tree: Any, meta: Mapping[str, Any]) -> Path:
-    """Write ``tree`` (leaves stacked over seeds) and ``meta`` as ``RUN/models/LABEL``,
-    replacing an earlier one whole: written beside it, then renamed into place."""
+def write_tree(folder: Path, tree: Any, meta: Mapping[str, Any]) -> Path:
+    """``folder`` = an orbax checkpoint of ``tree`` (``tree/``) and ``meta`` (``meta.json``),
+    replacing an earlier one whole: written beside it, then renamed into place. The
+    planners' resume checkpoints are written this way too."""
     import orbax.checkpoint as ocp
 
-    final = model_dir(run_dir, label)
+    final = Path(folder)
     final.parent.mkdir(parents=True, exist_ok=True)
     staging = final.with_name(final.name + ".writing")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(staging / TREE, jax.tree.map(np.asarray, tree))
+    checkpointer.save((staging / TREE).resolve(), jax.tree.map(np.asarray, tree))
     checkpointer.wait_until_finished()
-    (staging / META).write_text(json.dumps({"label": label, **meta}, indent=1, sort_keys=True))
+    (staging / META).write_text(json.dumps(meta, indent=1, sort_keys=True))
     old = final.with_name(final.name + ".old")
     shutil.rmtree(old, ignore_errors=True)
     if final.exists():
@@ -70,6 +71,11 @@ def save_models(run_dir: Path, label: str, tree: Any, meta: Mapping[str, Any]) -
     staging.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def save_models(run_dir: Path, label: str, tree: Any, meta: Mapping[str, Any]) -> Path:
+    """Write ``tree`` (leaves stacked over seeds) and ``meta`` as ``RUN/models/LABEL``."""
+    return write_tree(model_dir(run_dir, label), tree, {"label": label, **meta})
 
 
 def saved_labels(run_dir: Path) -> list[str]:
@@ -103,15 +109,19 @@ def _leaf_table(tree: Any) -> dict[tuple[str, ...], tuple[tuple[int, ...], np.dt
     return {tuple(part(k) for k in path): (tuple(x.shape), np.dtype(x.dtype)) for path, x in leaves}
 
 
-def load_models(run_dir: Path, label: str, template: Any) -> Any:
-    """The saved tree of ``label`` in ``template``'s structure; UserError when the saved
-    tree's structure, shapes or dtypes are not the template's."""
+def read_tree(folder: Path, template: Any) -> tuple[Any, dict[str, Any]]:
+    """(tree in ``template``'s structure, meta) of a ``write_tree`` folder; UserError when
+    it is missing or unreadable, or when the saved tree's structure, shapes or dtypes are
+    not the template's."""
     import orbax.checkpoint as ocp
 
-    load_meta(run_dir, label)
-    path = (model_dir(run_dir, label) / TREE).resolve()
+    path = (Path(folder) / TREE).resolve()
     checkpointer = ocp.StandardCheckpointer()
-    saved = _leaf_table(checkpointer.metadata(path).item_metadata.tree)
+    try:
+        meta = json.loads((Path(folder) / META).read_text())
+        saved = _leaf_table(checkpointer.metadata(path).item_metadata.tree)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{folder} is not a readable saved tree ({str(e).splitlines()[0][:200]})") from None
     wanted = _leaf_table(template)
     for where in sorted(set(saved) | set(wanted)):
         if saved.get(where) != wanted.get(where):
@@ -120,4 +130,10 @@ def load_models(run_dir: Path, label: str, template: Any) -> Any:
             raise UserError(f"{path}: the saved tree is not this model's: {'/'.join(where)} is {show(saved.get(where))} "
                             f"there and {show(wanted.get(where))} here")
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.dtype(x.dtype)), template)
-    return checkpointer.restore(path, abstract)
+    return checkpointer.restore(path, abstract), meta
+
+
+def load_models(run_dir: Path, label: str, template: Any) -> Any:
+    """The saved tree of ``label`` in ``template``'s structure (``read_tree``)."""
+    load_meta(run_dir, label)
+    return read_tree(model_dir(run_dir, label), template)[0]
