@@ -215,7 +215,7 @@ def _saved(args: argparse.Namespace) -> tuple[dict, object, Path, list[str], int
     doc = report.load_results(args.run)
     suite = report.suite_of(doc, args.suite)
     if getattr(suite.module, f"{args.command}_saved", None) is None:
-        raise UserError(f"suite {suite.name} keeps no models to {args.command}")
+        raise UserError(f"jaxplan {args.command} does not serve suite {suite.name} (its module has no {args.command}_saved)")
     run_dir = Path(doc["_path"]).parent
     labels = saved_labels(run_dir)
     if not labels:

@@ -72,12 +72,12 @@ def test_evaluate_and_render_of_a_run_without_models_say_so(capsys, committed_ru
     assert not (committed_run / "videos").exists()
 
 
-def test_a_suite_that_keeps_no_models_says_so(capsys, tmp_path):
+def test_a_suite_without_saved_model_commands_says_so(capsys, tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     shutil.copy(REPO / "results" / "env-speed" / "results.json", run)  # a speed benchmark: nothing trained
     status, _, err = cli_here(capsys, "evaluate", str(run))
-    assert status == 2 and "suite env-speed keeps no models to evaluate" in err
+    assert status == 2 and "jaxplan evaluate does not serve suite env-speed" in err
 
 
 SOAP_SUITE = '''

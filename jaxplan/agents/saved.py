@@ -19,8 +19,8 @@ from jaxplan.agents import core
 from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.train import get_algorithm
 from jaxplan.runner.api import Configuration
-from jaxplan.runner.seeds import map_seed_batches
 from jaxplan.runner.models import configuration_meta, configuration_of, load_meta, load_models, save_models
+from jaxplan.runner.seeds import map_seed_batches
 
 ConfigOf = Callable[[Configuration], TrainConfig]
 

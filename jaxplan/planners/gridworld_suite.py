@@ -60,6 +60,7 @@ from jaxplan.errors import ConfigError
 from jaxplan.planners.models import make_model
 from jaxplan.planners.suite import timed_compile
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
+from jaxplan.runner.models import configuration_meta, save_models
 from jaxplan.runner.seeds import first_seed_batch, map_seed_batches, seed_keys
 
 ALGORITHMS = ("vin", "gppn")
@@ -395,5 +396,6 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         extras["data"] = obstacle_grid.dataset_statistics(obstacle_grid.make_gridworld_dataset(
             3 * int(o["data_seed"]), min(o["train_maps"], 1000), OBSTACLE_SETTINGS[cfg.setting], o["trajectories"],
             config.corner_rule))
+    save_models(ctx.out_dir, cfg.label, {"params": state.params, "opt_state": state.opt_state}, configuration_meta(cfg))
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=float(np.sum(epoch_seconds)) + eval_s,
                                extras=extras)

@@ -1,5 +1,6 @@
-"""A run's trained 2D planners: kept by ``suite.run_configuration`` (``jaxplan.runner.models``),
-evaluated again by ``jaxplan evaluate`` and drawn by ``jaxplan render``.
+"""A run's trained planners: kept by ``suite.run_configuration`` and calvin-3d's
+(``jaxplan.runner.models``); the 2D ones evaluated again by ``jaxplan evaluate`` and drawn
+by ``jaxplan render``.
 
 The saved tree holds, stacked over the configuration's seeds, the selected epoch's
 parameters (``best_params``: what the test rollouts use), the final ones and the optimiser
@@ -27,7 +28,8 @@ def _model(state: tr.TrainState) -> dict[str, Any]:
 
 
 def keep(out_dir: Path, cfg: Configuration, state: tr.TrainState) -> Path:
-    """Save a configuration's trained planners (``state`` stacked over ``cfg.seeds``)."""
+    """Save a configuration's trained planners (``state`` stacked over ``cfg.seeds``: the
+    2D ``training.TrainState`` or calvin-3d's, which has the same parameter fields)."""
     return save_models(out_dir, cfg.label, _model(state), configuration_meta(cfg))
 
 

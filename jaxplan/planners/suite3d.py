@@ -48,8 +48,10 @@ import numpy as np
 
 from envs import maze3d_expert
 from envs.maze3d import NUM_ACTIONS
+from jaxplan.agents import saved as agent_models
 from jaxplan.code_digest import NATIVE_SOURCES, source_digest
 from jaxplan.errors import ConfigError
+from jaxplan.planners import saved as planner_models
 from jaxplan.planners import training3d as tr
 from jaxplan.planners.models import ALGORITHMS as PLANNERS
 from jaxplan.planners.navigator3d import BACKBONES
@@ -182,7 +184,8 @@ def run_rl_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationRe
 
     config, o = rl_config(cfg)
     run = ctx.run_seeds(make_train(config), cfg.seeds, seed_batch=cfg.seed_batch)
-    out = run.outputs
+    out = dict(run.outputs)
+    agent_models.keep(ctx.out_dir, cfg, out.pop("model"))
     metrics = [{"success": float(out["greedy_return"][i]), "train_success": float(out["return"][i]),
                 "episodes": float(out["episodes"][i])} for i in range(len(cfg.seeds))]
     steps = config.n_updates * config.rollout_size
@@ -313,6 +316,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         "figure": _figure_data(config, levels, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], ev.outcomes)),
         "motion": _forward_motion(config, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], state.best_params)),
     }
+    planner_models.keep(ctx.out_dir, cfg, state)
     remove_checkpoint(ckpt)
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=sum(epoch_seconds) + rollout_s,
                                extras=extras)
