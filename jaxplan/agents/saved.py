@@ -63,8 +63,8 @@ def evaluate_saved(run_dir: Path, label: str, config_of: ConfigOf, episodes_seed
 
 def episode_frames(run_dir: Path, label: str, config_of: ConfigOf, seed_index: int = 0,
                    episodes_seed: int | None = None) -> tuple[list[np.ndarray], float]:
-    """The frames (``env.render``) of one greedy episode of a saved agent (the first of its
-    evaluation episodes), and that episode's return."""
+    """The frames (``env.render``, one per step) of one greedy episode of a saved agent,
+    drawn from the evaluation key as ``evaluate`` draws its episodes, and its return."""
     _, config, algorithm, model = restore(run_dir, label, config_of)
     one = jax.tree.map(lambda x: np.asarray(x)[seed_index : seed_index + 1], model)
     key = _evaluation_keys(one, episodes_seed)[0]
