@@ -35,6 +35,13 @@ def test_a_saved_tree_loads_back_in_the_models_structure(tmp_path):
     np.testing.assert_array_equal(back["key"], tree["key"])
 
 
+def test_a_run_folder_given_relative_to_the_working_directory_saves_and_loads(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # jaxplan bench's default --out is the relative results/
+    save_models(Path("results") / "suite", "a/b/c", _tree(), {"seeds": [0, 1]})
+    back = load_models(Path("results") / "suite", "a/b/c", _tree())
+    np.testing.assert_array_equal(back["key"], _tree()["key"])
+
+
 @pytest.mark.parametrize("change", ["shape", "dtype", "structure"])
 def test_loading_a_tree_that_is_not_the_models_fails_with_one_line(tmp_path, change):
     save_models(tmp_path, "ppo/x/default", _tree(), {"seeds": [0, 1]})
