@@ -71,6 +71,14 @@ def suite_file(tmp_path: Path) -> Path:
     return p
 
 
+def named_leaves(tree) -> list[tuple[str, object]]:
+    """(path, array) of every leaf of a pytree, e.g. a training run's outputs with the
+    trained model's parameters inside: ``['model']['params']...``."""
+    import jax
+
+    return [(jax.tree_util.keystr(path), x) for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
 def cli_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(TESTS), str(REPO), env.get("PYTHONPATH", "")])

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import named_leaves
 from envs import registry
 from jaxplan.agents import algorithm_config, get_algorithm, make_train, setting_config
 from jaxplan.agents import networks as nn
@@ -105,16 +106,16 @@ def test_rmsprop_steps_as_torch_with_gradient_clipping():
 def test_a2c_same_seed_same_numbers_and_one_step_on_the_whole_rollout():
     config = setting_config("a2c", "corridor-3", total_steps=640)
     a, b = _run(config, [3, 3, 4]), _run(config, [3, 3, 4])
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-        assert np.all(np.isfinite(a[name])), name
-        np.testing.assert_array_equal(a[name][0], a[name][1], err_msg=name)  # same key
+    for (name, x), (_, y) in zip(named_leaves(a), named_leaves(b)):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+        assert np.all(np.isfinite(x)), name
+        np.testing.assert_array_equal(x[0], x[1], err_msg=name)  # same key
     assert a["final_value_loss"][0] != a["final_value_loss"][2]  # another seed
     assert a["curve_steps"][0, -1] == 640  # 128 rollouts of 5 steps
     # minibatch settings do not apply: the one step per rollout is on the whole batch
     c = _run(config.replace(n_epochs=4, batch_size=1), [3, 3, 4])
-    for name in c:
-        np.testing.assert_array_equal(c[name], a[name], err_msg=name)
+    for (name, x), (_, y) in zip(named_leaves(c), named_leaves(a)):
+        np.testing.assert_array_equal(x, y, err_msg=name)
 
 
 def test_a2c_learns_cartpole():
@@ -222,7 +223,7 @@ def test_cnn_agents_train_on_maze3d_end_to_end(algorithm):
         assert np.all(np.isfinite(a[name])), (name, a[name])
     assert np.all((0.0 <= a["greedy_return"]) & (a["greedy_return"] <= 1.0))
     assert np.all(a["final_value_loss"] > 0.0) and np.all(a["final_entropy"] > 1.0)  # 5 actions: log 5 = 1.61
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-        np.testing.assert_array_equal(a[name][0], a[name][1], err_msg=name)
+    for (name, x), (_, y) in zip(named_leaves(a), named_leaves(b)):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+        np.testing.assert_array_equal(x[0], x[1], err_msg=name)
     assert a["final_value_loss"][0] != a["final_value_loss"][2]

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import named_leaves
 from jaxplan.agents import get_algorithm, make_train, setting_config
 from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.core import gae
@@ -131,9 +132,9 @@ def test_authors_variant_is_ppoc_only_and_trains_reproducibly():
     run = jax.jit(jax.vmap(make_train(config)))
     keys = jax.vmap(jax.random.key)(np.array([1, 2]))
     a, b = (jax.tree.map(np.asarray, run(keys)) for _ in range(2))
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-        assert np.all(np.isfinite(a[name])), name
+    for (name, x), (_, y) in zip(named_leaves(a), named_leaves(b)):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+        assert np.all(np.isfinite(x)), name
     default = jax.tree.map(np.asarray, jax.jit(jax.vmap(make_train(config.replace(variant="default"))))(keys))
     assert not np.array_equal(a["final_value_loss"], default["final_value_loss"])
 

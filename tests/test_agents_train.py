@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from flax import struct
 
+from conftest import named_leaves
 from envs import registry
 from envs.core import EnvParams, Environment
 from envs.spaces import Box
@@ -24,9 +25,9 @@ def test_same_seed_same_numbers_and_seeds_differ():
     keys = jax.vmap(jax.random.key)(np.array([3, 3, 4]))
     a = jax.tree.map(np.asarray, run(keys))
     b = jax.tree.map(np.asarray, run(keys))
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-        assert np.all(np.isfinite(a[name])), name
+    for (name, x), (_, y) in zip(named_leaves(a), named_leaves(b)):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+        assert np.all(np.isfinite(x)), name
     np.testing.assert_array_equal(a["final_value_loss"][0], a["final_value_loss"][1])  # same key
     assert a["final_value_loss"][0] != a["final_value_loss"][2]  # another seed
     assert a["curve_steps"][0, -1] == 640 and a["curve_return"].shape == (3, 10)
@@ -42,9 +43,9 @@ def test_a_seeds_run_does_not_depend_on_how_many_seeds_run_beside_it():
     among_eight = run_seeds(train, list(range(8)), seed_batch=2).outputs
     alone = run_seeds(train, [4], seed_batch=2).outputs
     second = run_seeds(train, [9, 4, 1], seed_batch=2).outputs
-    for name in among_eight:
-        np.testing.assert_array_equal(among_eight[name][4], alone[name][0], err_msg=name)
-        np.testing.assert_array_equal(among_eight[name][4], second[name][1], err_msg=name)
+    for (name, x), (_, y), (_, z) in zip(named_leaves(among_eight), named_leaves(alone), named_leaves(second)):
+        np.testing.assert_array_equal(x[4], y[0], err_msg=name)
+        np.testing.assert_array_equal(x[4], z[1], err_msg=name)
     assert among_eight["final_value_loss"][4] != among_eight["final_value_loss"][5]
 
 
