@@ -173,6 +173,15 @@ def test_rollouts_are_deterministic_and_end_within_the_step_limit(tiny):
     steps = np.asarray(a.steps)
     assert ((steps >= 1) & (steps <= config.max_steps)).all()
     assert int(a.first_steps) == int(steps[0])
+    np.testing.assert_array_equal(np.asarray(a.end_poses[0]), np.asarray(a.first_poses[int(a.first_steps)]))
+
+
+def test_progress_is_the_mean_share_of_the_oracle_path_covered():
+    optimal = jnp.asarray([10.0, 4.0, 0.0, jnp.inf, 8.0])
+    remaining = jnp.asarray([0.0, 6.0, 0.0, 3.0, jnp.inf])
+    # the third and fourth levels count for nothing (start at the target; target out of
+    # reach); the fifth ends where the target is out of reach, which counts as no headway
+    assert float(tr.progress(optimal, remaining)) == pytest.approx((1.0 - 0.5 + 0.0) / 3)
 
 
 def _cfg(**options) -> Configuration:

@@ -21,7 +21,9 @@ seeds and code), so a killed run resumes at its last finished epoch.
 Metrics per seed: ``success`` and ``spl`` (fractions) of greedy rollouts with the
 parameters of the lowest validation loss; ``random_success``, a uniformly random policy's
 success on the same test mazes (chance level) and ``success_above_random`` = success -
-random_success; ``val_loss``, ``best_epoch`` (1-based); ``epoch_seconds`` (all seeds
+random_success; ``progress``, the mean share of the oracle's path to the target that an
+episode covers (``training3d.progress``), with ``random_progress`` and
+``progress_above_random`` likewise; ``val_loss``, ``best_epoch`` (1-based); ``epoch_seconds`` (all seeds
 together) and ``rollout_seconds`` (the test rollouts, all seeds together). The RL
 baselines': ``success`` (greedy episodes on fresh mazes, ended with success as soon as the
 agent is near the target: the thesis' relaxation for them), ``train_success`` (the last 100
@@ -215,9 +217,10 @@ def checkpoint_path(cache_dir: Path, config: tr.Planner3DConfig, data: Mapping[s
     return Path(cache_dir) / "checkpoints" / "planners3d" / f"{config.algorithm}-{config.backbone}-{config.size}-{digest}"
 
 
-def random_success(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array) -> float:
-    """Success of a uniformly random policy on ``levels`` (chance level): the same
-    episodes as the planners' rollouts, with each action drawn uniformly."""
+def random_policy(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array) -> tuple[float, float]:
+    """Success and ``training3d.progress`` of a uniformly random policy on ``levels``
+    (chance level): the same episodes as the planners' rollouts, with each action drawn
+    uniformly."""
     from envs.maze3d import Maze3D
 
     params = config.env_params()
@@ -238,11 +241,16 @@ def random_success(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array
             st, _, terminated, truncated, info = env.transition(k_env, st, action, params)
             return st, terminated | truncated, info["success"]
 
-        return jax.lax.while_loop(cond, body, (state, jnp.array(False), jnp.array(False)))[2]
+        st, _, success = jax.lax.while_loop(cond, body, (state, jnp.array(False), jnp.array(False)))
+        return success, st.pose
 
-    n = jnp.arange(levels.count)
-    success = jax.jit(jax.vmap(one))(n, levels.walls, levels.target, levels.start)
-    return float(np.mean(np.asarray(success)))
+    @jax.jit
+    def run(levels):
+        success, ends = jax.vmap(one)(jnp.arange(levels.count), levels.walls, levels.target, levels.start)
+        return success.mean(), tr.progress(tr.optimal_steps(config, levels), tr.optimal_steps(config, levels, ends))
+
+    success, headway = jax.device_get(run(levels))
+    return float(success), float(headway)
 
 
 def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResult:
@@ -288,9 +296,9 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     t = time.perf_counter()
     ev = jax.device_get(map_seed_batches(eval_compiled, state.best_params, levels, optimal, width=width))
     rollout_s = time.perf_counter() - t
-    chance = random_success(config, levels, rollout_key)
-    ctx.progress(f"rollouts on {levels.count} mazes ({rollout_s:.1f}s): success "
-                 f"{np.mean(ev.success):.3f} (random policy {chance:.3f})")
+    chance, chance_progress = random_policy(config, levels, rollout_key)
+    ctx.progress(f"rollouts on {levels.count} mazes ({rollout_s:.1f}s): success {np.mean(ev.success):.3f}, "
+                 f"progress {np.mean(ev.progress):.3f} (random policy {chance:.3f}, {chance_progress:.3f})")
 
     sec_epoch = float(np.mean(epoch_seconds)) if epoch_seconds else None
     metrics = [{
@@ -298,6 +306,9 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         "spl": float(ev.spl[i]),
         "random_success": chance,
         "success_above_random": float(ev.success[i]) - chance,
+        "progress": float(ev.progress[i]),
+        "random_progress": chance_progress,
+        "progress_above_random": float(ev.progress[i]) - chance_progress,
         "val_loss": float(state.best_val_loss[i]),
         "best_epoch": int(state.best_epoch[i]) + 1,
         "epoch_seconds": sec_epoch,

@@ -437,12 +437,13 @@ def sample_levels(key: jax.Array, count: int, params: Maze3DParams) -> Levels:
 
 @struct.dataclass
 class Outcomes:
-    """How the episodes ended: success (N,) bool, steps (N,) int32 (done included), and the
-    first level's episode for figures: poses (max_steps + 1, 3), its last plan's value and
-    reward maps (O, N, N)."""
+    """How the episodes ended: success (N,) bool, steps (N,) int32 (done included), the
+    final poses (N, 3), and the first level's episode for figures: poses (max_steps + 1, 3),
+    its last plan's value and reward maps (O, N, N)."""
 
     success: jax.Array
     steps: jax.Array
+    end_poses: jax.Array
     first_poses: jax.Array
     first_value: jax.Array
     first_reward: jax.Array
@@ -523,7 +524,7 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
     probe_plan = jax.eval_shape(lambda s, c: model.apply(params, s, c, None, None, False, method=Navigator3D.plan),
                                 memory.sums, memory.counts)
     value = jnp.zeros(probe_plan.value.shape, probe_plan.value.dtype)
-    outcome = (jnp.zeros(N, bool), jnp.zeros(N, jnp.int32))
+    outcome = (jnp.zeros(N, bool), jnp.zeros(N, jnp.int32), levels.start)
     first = (jnp.zeros((limit + 1, 3), jnp.float32).at[0].set(levels.start[0]), value[0], value[0],
              jnp.array(False), jnp.zeros((), jnp.int32))
     carry = (state, memory, value, jnp.zeros(P, jnp.int32), slot_level, jnp.ones(P, bool), jnp.int32(P), outcome,
@@ -533,7 +534,7 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
         return jnp.any(carry[5])
 
     def body(carry):
-        state, memory, value, t, level, active, next_level, (succ, steps), first, first_running = carry
+        state, memory, value, t, level, active, next_level, (succ, steps, ends), first, first_running = carry
         features, cells, valid = frame_points(state.walls, state.target, state.pose)
         memory = remember(memory, t, features, cells, valid, W, M)
         plan = model.apply(params, memory.sums, memory.counts, value, config.warm_start & (t > 0), False,
@@ -547,6 +548,7 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
         where = jnp.where(ended, level, N)
         succ = succ.at[where].set(info["success"], mode="drop")
         steps = steps.at[where].set(t + 1, mode="drop")
+        ends = ends.at[where].set(nstate.pose, mode="drop")
         poses, _, _, _, _ = first
         recorded = (poses.at[t[0] + 1].set(nstate.pose[0]), plan.value[0], plan.reward[0], info["success"][0], t[0] + 1)
         first = select(first_running, recorded, first)
@@ -556,50 +558,65 @@ def rollout(params: Any, config: Planner3DConfig, levels: Levels, key: jax.Array
         memory = select(takes, fresh_memory(P), memory)
         t = jnp.where(takes, 0, t + 1)
         active = (active & ~ended) | takes
-        return state, memory, plan.value, t, new_level, active, next_level, (succ, steps), first, first_running
+        return state, memory, plan.value, t, new_level, active, next_level, (succ, steps, ends), first, first_running
 
     out = jax.lax.while_loop(cond, body, carry)
-    (succ, steps), (poses, fvalue, freward, fsucc, fsteps) = out[7], out[8]
+    (succ, steps, ends), (poses, fvalue, freward, fsucc, fsteps) = out[7], out[8]
     poses = poses[jnp.minimum(jnp.arange(limit + 1), fsteps)]
-    return Outcomes(success=succ, steps=steps, first_poses=poses, first_value=fvalue, first_reward=freward,
+    return Outcomes(success=succ, steps=steps, end_poses=ends, first_poses=poses, first_value=fvalue, first_reward=freward,
                     first_success=fsucc, first_steps=fsteps)
 
 
-def optimal_steps(config: Planner3DConfig, levels: Levels) -> jax.Array:
-    """(N,) the oracle's fewest lattice actions (done excluded) from each start state
-    (``envs.maze3d_lattice.lattice_distances`` without the near-wall cost)."""
+def optimal_steps(config: Planner3DConfig, levels: Levels, poses: Optional[jax.Array] = None) -> jax.Array:
+    """(N,) the oracle's fewest lattice actions (done excluded) from each level's start, or
+    from ``poses`` (N, 3) in it (``envs.maze3d_lattice.lattice_distances`` without the
+    near-wall cost)."""
     lattice = config.resolved().lattice()
 
-    def one(walls, target, start):
+    def one(walls, target, pose):
         D = lattice_distances(lattice, walls, target, near_cost=0.0)
-        s = lattice.state_of(start)
+        s = lattice.state_of(pose)
         return D[s[0], s[1], s[2]]
 
-    return jax.lax.map(lambda x: one(*x), (levels.walls, levels.target, levels.start))
+    poses = levels.start if poses is None else poses
+    return jax.lax.map(lambda x: one(*x), (levels.walls, levels.target, poses))
+
+
+def progress(optimal: jax.Array, remaining: jax.Array) -> jax.Array:
+    """Mean share of the way to the target that the episodes cover: the mean over levels
+    of (L*_start - L*_end) / L*_start, with L* the oracle's fewest lattice actions from the
+    start and from the final pose (``optimal_steps``); 1 for an episode that ends at the
+    target, about 0 for a walk that gets nowhere, negative for one that moves away. A
+    graded form of "beats a random policy" that counts the failed episodes' headway too."""
+    start = jnp.where(jnp.isfinite(optimal) & (optimal > 0), optimal, jnp.nan)
+    share = (start - jnp.where(jnp.isfinite(remaining), remaining, start)) / start
+    return jnp.nanmean(share)
 
 
 @struct.dataclass
 class Evaluation:
     success: jax.Array
     spl: jax.Array
+    progress: jax.Array
     outcomes: Outcomes
 
 
 def evaluate(params: Any, config: Planner3DConfig, levels: Levels, optimal: jax.Array, key: jax.Array) -> Evaluation:
-    """Success rate and mean SPL = success * L* / max(L, L*) of greedy rollouts (L the
-    actions before done, L* ``optimal``)."""
+    """Success rate, mean SPL = success * L* / max(L, L*) (L the actions before done, L*
+    ``optimal``) and ``progress`` of greedy rollouts."""
     out = rollout(params, config, levels, key)
     success = out.success.astype(jnp.float32)
     taken = (out.steps - 1).astype(jnp.float32)
     longest = jnp.maximum(taken, optimal)
     ratio = jnp.where(longest > 0, optimal / jnp.where(longest > 0, longest, 1.0), 1.0)
     ratio = jnp.where(jnp.isfinite(ratio), ratio, 0.0)
-    return Evaluation(success=success.mean(), spl=(success * ratio).mean(), outcomes=out)
+    headway = progress(optimal, optimal_steps(config, levels, out.end_poses))
+    return Evaluation(success=success.mean(), spl=(success * ratio).mean(), progress=headway, outcomes=out)
 
 
 __all__ = [
     "BatchShape", "DEFAULT_ITERATIONS", "Evaluation", "Levels", "MOTION_SIZE", "NUM_ACTIONS", "Outcomes",
     "EpochRunner", "Planner3DConfig", "Trajectories", "batch_shape", "end_epoch", "epoch_steps", "evaluate",
-    "init_state", "loss_on_batch", "optimal_steps", "rollout", "sample_levels", "train_epoch", "trajectories",
+    "init_state", "loss_on_batch", "optimal_steps", "progress", "rollout", "sample_levels", "train_epoch", "trajectories",
     "update_step", "validation_loss", "validation_step",
 ]
