@@ -152,3 +152,69 @@ def test_a_saved_calvin_planner_is_evaluated_and_rendered_from_the_cli(capsys, t
     assert cv2.imread(str(tmp_path / "v" / f"{name}.png")) is not None
     capture = cv2.VideoCapture(str(tmp_path / "v" / f"{name}.mp4"))
     assert capture.read()[0] and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) >= 2  # the start and a step at least
+
+
+CALVIN3D_SUITE = '''
+name = "calvin-3d-saved"
+description = "a tiny CALVIN + LPN and A2C on 3D mazes whose models are saved"
+module = "jaxplan.planners.suite3d"
+[table]
+metric = "success"
+[presets.tiny]
+seeds = 2
+configurations = [{algorithm = "calvin", setting = "maze-3x3", variant = "lpn"},
+                  {algorithm = "a2c", setting = "maze-3x3", variant = "cnn"}]
+[presets.tiny.options]
+train_trajectories = 12
+val_trajectories = 4
+test_mazes = 4
+epochs = 1
+channels = [8, 8, 8, 4]
+hidden = 8
+iterations = 4
+image_width = 16
+image_height = 12
+trajectories_per_batch = 3
+samples_per_batch = 6
+rollout_batch = 4
+max_steps = 8
+[presets.tiny.options.a2c]
+total_steps = 320
+n_envs = 4
+image_width = 36
+image_height = 36
+'''
+
+
+@pytest.mark.slow
+def test_saved_3d_planners_and_baselines_are_evaluated_and_rendered_from_the_cli(capsys, tmp_path):
+    from jaxplan.planners import saved3d
+
+    suite = tmp_path / "calvin-3d-saved.toml"
+    suite.write_text(CALVIN3D_SUITE)
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    args = ("--suite", str(suite), "--cache", str(cache))
+    assert cli_here(capsys, "bench", str(suite), "--preset", "tiny", "--out", str(out), "--cache", str(cache))[0] == 0
+    run = out / "calvin-3d-saved"
+    records = json.loads((run / "results.json").read_text())["records"]
+
+    status, text, err = cli_here(capsys, "evaluate", str(run), *args)
+    assert status == 0, err
+    assert text.count("equal to the recorded values") == 2, text
+    # Success on 4 mazes after one epoch is likely 0 for both seeds: progress, a float of
+    # the same rollouts, says that they are the run's own.
+    cfg, config, data, levels, model = saved3d.restore(run, "calvin/maze-3x3/lpn", cache)
+    ev = saved3d.rollouts(config, data, levels, model["best_params"], 2)
+    recorded = [r["metrics"]["progress"] for r in records if r["algorithm"] == "calvin"]
+    assert [float(x) for x in np.asarray(ev.progress)] == recorded
+    status, _, err = cli_here(capsys, "evaluate", str(run), *args, "--config", "calvin/maze-3x3/lpn", "--episodes-seed", "1")
+    assert status == 2 and "--episodes-seed is for the RL agents' suites" in err
+
+    status, text, err = cli_here(capsys, "render", str(run), *args, "--out", str(tmp_path / "v"))
+    assert status == 0, err
+    assert cv2.imread(str(tmp_path / "v" / "calvin__maze-3x3__lpn.png")) is not None
+    for name, most in (("calvin__maze-3x3__lpn", 9), ("a2c__maze-3x3__cnn", None)):
+        capture = cv2.VideoCapture(str(tmp_path / "v" / f"{name}.mp4"))
+        ok, frame = capture.read()
+        frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        assert ok and frame.ndim == 3 and frames >= 2 and (most is None or frames <= most), (name, frames)

@@ -1,6 +1,6 @@
 """A run's trained planners: kept by ``suite.run_configuration`` and calvin-3d's
 (``jaxplan.runner.models``); the 2D ones evaluated again by ``jaxplan evaluate`` and drawn
-by ``jaxplan render``.
+by ``jaxplan render`` (the 3D ones: ``saved3d``).
 
 The saved tree holds, stacked over the configuration's seeds, the selected epoch's
 parameters (``best_params``: what the test rollouts use), the final ones and the optimiser
@@ -23,14 +23,14 @@ from jaxplan.runner.models import configuration_meta, configuration_of, load_met
 from jaxplan.runner.seeds import map_seed_batches, seed_keys
 
 
-def _model(state: tr.TrainState) -> dict[str, Any]:
+def model_tree(state: tr.TrainState) -> dict[str, Any]:
     return {"best_params": state.best_params, "params": state.params, "opt_state": state.opt_state}
 
 
 def keep(out_dir: Path, cfg: Configuration, state: tr.TrainState) -> Path:
     """Save a configuration's trained planners (``state`` stacked over ``cfg.seeds``: the
     2D ``training.TrainState`` or calvin-3d's, which has the same parameter fields)."""
-    return save_models(out_dir, cfg.label, _model(state), configuration_meta(cfg))
+    return save_models(out_dir, cfg.label, model_tree(state), configuration_meta(cfg))
 
 
 def restore(run_dir: Path, label: str, cache_dir: Path):
@@ -42,18 +42,18 @@ def restore(run_dir: Path, label: str, cache_dir: Path):
     config, data = suite.planner_config(cfg)
     train_samples, _, test_levels, _ = suite.load_data(config, data, Path(cache_dir))
     init = jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config, train_samples.maps[0]))
-    template = _model(jax.eval_shape(init, seed_keys(cfg.seeds)))
+    template = model_tree(jax.eval_shape(init, seed_keys(cfg.seeds)))
     return cfg, config, test_levels, load_models(run_dir, label, template)
 
 
-def _no_episodes_seed(episodes_seed: int | None) -> None:
+def no_episodes_seed(episodes_seed: int | None) -> None:
     if episodes_seed is not None:
         raise UserError("a planner is evaluated on its run's test mazes; --episodes-seed is for the RL agents' suites")
 
 
 def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed: int | None = None) -> dict[str, Any]:
     """Success of each saved seed's selected parameters on the run's test mazes."""
-    _no_episodes_seed(episodes_seed)
+    no_episodes_seed(episodes_seed)
     cfg, config, test_levels, model = restore(run_dir, label, cache_dir)
     run = jax.jit(jax.vmap(lambda p, lv: tr.evaluate(p, config, *lv), in_axes=(0, None)))
     # As many seeds a program as in training: a seed's numbers depend on that width.
@@ -70,7 +70,7 @@ def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, e
     from jaxplan.planners.suite import figure_data
     from jaxplan.runner.video import write_mp4
 
-    _no_episodes_seed(episodes_seed)
+    no_episodes_seed(episodes_seed)
     _, config, test_levels, model = restore(run_dir, label, cache_dir)
     params = jax.tree.map(lambda x: np.asarray(x)[0], model["best_params"])
     ev = jax.device_get(jax.jit(lambda p, lv: tr.evaluate(p, config, *lv))(params, test_levels))

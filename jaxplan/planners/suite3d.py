@@ -217,6 +217,17 @@ def checkpoint_path(cache_dir: Path, config: tr.Planner3DConfig, data: Mapping[s
     return Path(cache_dir) / "checkpoints" / "planners3d" / f"{config.algorithm}-{config.backbone}-{config.size}-{digest}"
 
 
+def test_rollout_key(data: Mapping[str, int]) -> jax.Array:
+    """The key of the test rollouts' motion noise (and of the random policy's actions)."""
+    return jax.random.key(2 * data["data_seed"] + 3)
+
+
+def evaluation_program(config: tr.Planner3DConfig, key: jax.Array):
+    """(stacked parameters, levels, optimal steps) -> ``training3d.Evaluation`` per seed: the
+    test rollouts of a configuration, as the suite runs them and ``saved3d`` reruns them."""
+    return jax.vmap(lambda p, lv, opt: tr.evaluate(p, config, lv, opt, key), in_axes=(0, None, None))
+
+
 def random_policy(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array) -> tuple[float, float]:
     """Success and ``training3d.progress`` of a uniformly random policy on ``levels``
     (chance level): the same episodes as the planners' rollouts, with each action drawn
@@ -289,8 +300,8 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
                      f"{np.mean(m.val_loss):.4f}, val accuracy {np.mean(m.val_accuracy):.3f} ({epoch_seconds[-1]:.1f}s)")
 
     optimal = jax.jit(lambda lv: tr.optimal_steps(config, lv))(levels)
-    rollout_key = jax.random.key(2 * data["data_seed"] + 3)
-    eval_fn = jax.vmap(lambda p, lv, opt: tr.evaluate(p, config, lv, opt, rollout_key), in_axes=(0, None, None))
+    rollout_key = test_rollout_key(data)
+    eval_fn = evaluation_program(config, rollout_key)
     eval_compiled, c = timed_compile(eval_fn, first_seed_batch(state.best_params, width), levels, optimal)
     compile_s += c
     t = time.perf_counter()
@@ -324,7 +335,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
                   "val_loss": [float(np.mean(h["val_loss"])) for h in history]},
         "curve_per_seed": {"val_loss": np.asarray([h["val_loss"] for h in history], np.float64).T.tolist()},
         "training_segments": segments,
-        "figure": _figure_data(config, levels, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], ev.outcomes)),
+        "figure": figure_data(config, levels, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], ev.outcomes)),
         "motion": _forward_motion(config, jax.tree_util.tree_map(lambda x: np.asarray(x)[0], state.best_params)),
     }
     planner_models.keep(ctx.out_dir, cfg, state)
@@ -347,7 +358,7 @@ def curve_rows(extra: Mapping[str, Any], seeds):
                 yield seed, epoch, "val_loss", value
 
 
-def _figure_data(config: tr.Planner3DConfig, levels: tr.Levels, first: tr.Outcomes) -> dict[str, Any]:
+def figure_data(config: tr.Planner3DConfig, levels: tr.Levels, first: tr.Outcomes) -> dict[str, Any]:
     """The first test maze, seed 0's episode and last plan on it, and the expert's path
     from the same start (JSON-ready; ``figures3d`` renders the frames from the poses)."""
     from envs.maze3d import Maze3D
@@ -384,6 +395,20 @@ def _forward_motion(config: tr.Planner3DConfig, params: Any) -> list | None:
     p = np.exp(logits - logits.max(-1, keepdims=True))
     p = (p / p.sum(-1, keepdims=True)).reshape(A, O, O, k, k)
     return p[FORWARD].sum(axis=1).tolist()
+
+
+def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed: int | None = None) -> dict[str, Any]:
+    """``jaxplan evaluate``: the saved planners' or RL baselines' success (``saved3d``)."""
+    from jaxplan.planners import saved3d
+
+    return saved3d.evaluate_saved(run_dir, label, cache_dir=cache_dir, episodes_seed=episodes_seed)
+
+
+def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, episodes_seed: int | None = None) -> list[Path]:
+    """``jaxplan render``: seed 0's episode on the first test maze (``saved3d``)."""
+    from jaxplan.planners import saved3d
+
+    return saved3d.render_saved(run_dir, label, out_dir, cache_dir=cache_dir, episodes_seed=episodes_seed)
 
 
 def write_artifacts(records, out_dir: Path, preset_name: str, options: Mapping[str, Any],
