@@ -24,6 +24,8 @@ from jaxplan.runner.seeds import map_seed_batches, seed_keys
 
 
 def model_tree(state: tr.TrainState) -> dict[str, Any]:
+    """What is saved of a training state (2D or calvin-3d's): selected and final
+    parameters, optimiser state."""
     return {"best_params": state.best_params, "params": state.params, "opt_state": state.opt_state}
 
 
