@@ -4,7 +4,10 @@
     python -m benchmarks.vin_plateau swap 0 2 [--mazes 2000 --epochs 20]
         seed 0's initial parameters with seed 2's batch order, and seed 2's with seed 0's;
     python -m benchmarks.vin_plateau shift 0 1 4 --delta 0.01
-        the seeds' own start with every value-kernel weight (q_value_kernel) raised by delta.
+        the seeds' own start with every value-kernel weight (q_value_kernel) raised by delta;
+    python -m benchmarks.vin_plateau graft 0 2 --groups q_value_kernel q_reward_kernel
+        seed 0's start (and batch order) with those parameter groups taken from seed 2's,
+        beside seed 0's own start (each group named by a piece of its parameter path).
 
 Both train VIN on calvin-2d's fully observable mazes with whole-episode batches (the
 fo-thesis network: hidden 150, K = 40, batch 128, Adam 5e-3) through the suite's own
@@ -18,6 +21,7 @@ import argparse
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxplan.planners import suite, training as tr
@@ -31,15 +35,16 @@ OPTIONS = {"train_mazes": 2000, "val_mazes": 200, "test_mazes": 200, "curve_maze
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("mode", choices=("swap", "shift"))
+    ap.add_argument("mode", choices=("swap", "shift", "graft"))
     ap.add_argument("seeds", type=int, nargs="+")
     ap.add_argument("--mazes", type=int, default=OPTIONS["train_mazes"])
     ap.add_argument("--epochs", type=int, default=OPTIONS["epochs"])
     ap.add_argument("--delta", type=float, default=0.01)
+    ap.add_argument("--groups", nargs="+", default=["q_value_kernel"])
     ap.add_argument("--cache", type=Path, default=None)
     args = ap.parse_args()
-    if args.mode == "swap" and len(args.seeds) != 2:
-        ap.error("swap takes two seeds")
+    if args.mode in ("swap", "graft") and len(args.seeds) != 2:
+        ap.error(f"{args.mode} takes two seeds")
     seeds = tuple(args.seeds)
     options = {**OPTIONS, "train_mazes": args.mazes, "epochs": args.epochs}
     cfg = Configuration(suite="calvin-2d", preset="vin-plateau", algorithm="vin", setting="fully-observable",
@@ -51,6 +56,15 @@ def main() -> None:
     if args.mode == "swap":
         state = state.replace(seed_key=state.seed_key[::-1])  # each run trains in the other seed's order
         runs = [f"seed {seeds[0]} parameters, seed {seeds[1]} order", f"seed {seeds[1]} parameters, seed {seeds[0]} order"]
+    elif args.mode == "graft":
+        def graft(path, x):  # run 0: seed A with seed B's groups; run 1: seed A as drawn
+            grafted = any(g in jax.tree_util.keystr(path) for g in args.groups)
+            return jnp.stack([x[1] if grafted else x[0], x[0]])
+
+        params = jax.tree_util.tree_map_with_path(graft, state.params)
+        state = state.replace(params=params, best_params=params, opt_state=jax.vmap(config.resolved().optimizer().init)(params),
+                              seed_key=jnp.stack([state.seed_key[0], state.seed_key[0]]))
+        runs = [f"seed {seeds[0]} with seed {seeds[1]}'s {', '.join(args.groups)}", f"seed {seeds[0]} as drawn"]
     else:
         params = jax.tree_util.tree_map_with_path(
             lambda path, x: x + args.delta if "q_value_kernel" in jax.tree_util.keystr(path) else x, state.params)
