@@ -183,3 +183,17 @@ def test_stale_files_are_the_suites_code_changed_since_the_runs_commit():
     assert report.stale_files({**doc, "provenance": {"git_commit": head}}, suite) == []
     assert report.stale_files({**doc, "provenance": {"git_commit": "0" * 40}}, suite) is None
     assert report.stale_files({**doc, "provenance": {}}, suite) is None
+
+
+def test_a_table_describes_its_preset_as_run_once_the_suite_file_has_changed():
+    from jaxplan.runner.report import preset_lines
+    from jaxplan.runner.suites import load_suite
+
+    suite = load_suite("soap-mujoco")
+    rec = lambda alg, setting, seed: {"algorithm": alg, "setting": setting, "variant": "default", "seed": seed}
+    same = [rec("ppo-lstm", "reacher", s) for s in range(3)]  # what lstm-check runs
+    assert preset_lines(same, suite, "lstm-check")[0] == f"Preset `lstm-check`: {suite.presets['lstm-check'].description}."
+    fewer = [rec(a, "reacher", 0) for a in ("ppo", "soap")]  # cpu runs more tasks and agents than this
+    line = preset_lines(fewer, suite, "cpu")[0]
+    assert "as this run ran it: ppo, soap on reacher (default), seeds 0" in line
+    assert suite.presets["cpu"].description not in line

@@ -98,6 +98,23 @@ INTERVALS_NOTE = (
 )
 
 
+def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str) -> list[str]:
+    """The table's line on its preset: the suite file's description while the preset still
+    runs the records' configurations; once it has changed, what the records themselves say
+    was run (a table describes its run, not the preset's later form)."""
+    p = suite.presets.get(preset)
+    ran = sorted({(r["algorithm"], r["setting"], r["variant"]) for r in records})
+    if p is not None and p.description and ran == sorted(set(p.configurations)):
+        return [f"Preset `{preset}`: {p.description}.", ""]
+    if p is None:
+        return []
+    seeds = sorted({int(r["seed"]) for r in records})
+    names = lambda i: ", ".join(dict.fromkeys(c[i] for c in ran))
+    return [f"Preset `{preset}` as this run ran it: {names(0)} on {names(1)} ({names(2)}), seeds "
+            f"{', '.join(map(str, seeds))}; the suite file's `{preset}` preset has changed since, and "
+            "results.json holds the options this run used.", ""]
+
+
 def generic_table(records: list[dict[str, Any]], suite: Any, preset: str) -> str:
     """One row per (setting, algorithm, variant): the table metric (mean, IQM and the
     interval of the mean over seeds, or mean +- std where ``[table] intervals = false``)
@@ -123,8 +140,7 @@ def generic_table(records: list[dict[str, Any]], suite: Any, preset: str) -> str
         "",
         suite.description,
         "",
-        *([f"Preset `{preset}`: {suite.presets[preset].description}.", ""]
-          if preset in suite.presets and suite.presets[preset].description else []),
+        *preset_lines(records, suite, preset),
         note,
         "",
         "| " + " | ".join(head) + " |",
