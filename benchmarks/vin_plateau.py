@@ -53,6 +53,10 @@ def main() -> None:
     train, val, _, curve = suite.load_data(config, data, args.cache or default_cache_dir())
     state = jax.jit(jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config, train.maps[0])))(
         seed_keys(seeds))
+    def restart(params, **fields):  # the run starts from ``params`` with a fresh optimiser
+        return state.replace(params=params, best_params=params,
+                             opt_state=jax.vmap(config.resolved().optimizer().init)(params), **fields)
+
     if args.mode == "swap":
         state = state.replace(seed_key=state.seed_key[::-1])  # each run trains in the other seed's order
         runs = [f"seed {seeds[0]} parameters, seed {seeds[1]} order", f"seed {seeds[1]} parameters, seed {seeds[0]} order"]
@@ -62,13 +66,12 @@ def main() -> None:
             return jnp.stack([x[1] if grafted else x[0], x[0]])
 
         params = jax.tree_util.tree_map_with_path(graft, state.params)
-        state = state.replace(params=params, best_params=params, opt_state=jax.vmap(config.resolved().optimizer().init)(params),
-                              seed_key=jnp.stack([state.seed_key[0], state.seed_key[0]]))
+        state = restart(params, seed_key=jnp.stack([state.seed_key[0], state.seed_key[0]]))
         runs = [f"seed {seeds[0]} with seed {seeds[1]}'s {', '.join(args.groups)}", f"seed {seeds[0]} as drawn"]
     else:
         params = jax.tree_util.tree_map_with_path(
             lambda path, x: x + args.delta if "q_value_kernel" in jax.tree_util.keystr(path) else x, state.params)
-        state = state.replace(params=params, best_params=params, opt_state=jax.vmap(config.resolved().optimizer().init)(params))
+        state = restart(params)
         runs = [f"seed {s}, value kernel + {args.delta}" for s in seeds]
     print("validation loss per epoch:", "; ".join(runs))
     epoch = jax.jit(jax.vmap(lambda s: tr.train_epoch(s, config, train, val, curve)))

@@ -203,7 +203,7 @@ def test_saved_3d_planners_and_baselines_are_evaluated_and_rendered_from_the_cli
     assert text.count("equal to the recorded values") == 2, text
     # Success on 4 mazes after one epoch is likely 0 for both seeds: progress, a float of
     # the same rollouts, says that they are the run's own.
-    cfg, config, data, levels, model = saved3d.restore(run, "calvin/maze-3x3/lpn", cache)
+    cfg, config, data, levels, model = saved3d.restore(run, "calvin/maze-3x3/lpn")
     ev = saved3d.rollouts(config, data, levels, model["best_params"], 2)
     recorded = [r["metrics"]["progress"] for r in records if r["algorithm"] == "calvin"]
     assert [float(x) for x in np.asarray(ev.progress)] == recorded

@@ -35,14 +35,15 @@ def _rl_config_of(cfg):
     return rl_config(cfg)[0]
 
 
-def restore(run_dir: Path, label: str, cache_dir: Path):
+def restore(run_dir: Path, label: str):
     """(configuration, planner config, data sizes, test levels, model tree) of ``label``'s
-    saved planners; the saved tree is checked against the one ``training3d.init_state`` makes."""
+    saved planners; the saved tree is checked against the one ``training3d.init_state`` makes.
+    The test mazes come from the configuration alone, so no dataset is read."""
     from jaxplan.planners import suite3d
 
     cfg = configuration_of(load_meta(run_dir, label))
     config, data = suite3d.planner_config(cfg)
-    _, _, levels = suite3d.load_data(config, data, Path(cache_dir))
+    levels = suite3d.test_levels(config, data)
     init = jax.vmap(lambda k: tr.init_state(jax.random.wrap_key_data(k), config))
     template = planner_models.model_tree(jax.eval_shape(init, seed_keys(cfg.seeds)))
     return cfg, config, data, levels, load_models(run_dir, label, template)
@@ -65,7 +66,7 @@ def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed:
         out = agent_models.evaluate_saved(run_dir, label, _rl_config_of, episodes_seed)
         return {**out, "metric": "success"}  # the baselines' return is 1 on success only
     planner_models.no_episodes_seed(episodes_seed)
-    cfg, config, data, levels, model = restore(run_dir, label, cache_dir)
+    cfg, config, data, levels, model = restore(run_dir, label)
     ev = rollouts(config, data, levels, model["best_params"], cfg.seed_batch or len(cfg.seeds))
     return {"seeds": list(cfg.seeds), "metric": "success", "values": [float(x) for x in np.asarray(ev.success)],
             "episodes": levels.count}
@@ -85,7 +86,7 @@ def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, e
         frames, _ = agent_models.episode_frames(run_dir, label, _rl_config_of, 0, episodes_seed)
         return [write_mp4(Path(out_dir) / f"{name}.mp4", frames)]
     planner_models.no_episodes_seed(episodes_seed)
-    cfg, config, data, levels, model = restore(run_dir, label, cache_dir)
+    cfg, config, data, levels, model = restore(run_dir, label)
     width = cfg.seed_batch or len(cfg.seeds)
     first_batch = jax.tree.map(lambda x: np.asarray(x)[:width], model["best_params"])
     ev = rollouts(config, data, levels, first_batch, width)

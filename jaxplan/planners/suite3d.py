@@ -205,8 +205,12 @@ def load_data(config: tr.Planner3DConfig, data: Mapping[str, int], cache_dir: Pa
     lattice = config.lattice()
     train = maze3d_expert.load_or_make_dataset(2 * seed, data["train_trajectories"], size=config.size, cache_dir=cache)
     val = maze3d_expert.load_or_make_dataset(2 * seed + 1, data["val_trajectories"], size=config.size, cache_dir=cache)
-    levels = tr.sample_levels(jax.random.key(2 * seed + 2), data["test_mazes"], config.env_params())
-    return tr.trajectories(train, lattice), tr.trajectories(val, lattice), levels
+    return tr.trajectories(train, lattice), tr.trajectories(val, lattice), test_levels(config, data)
+
+
+def test_levels(config: tr.Planner3DConfig, data: Mapping[str, int]) -> tr.Levels:
+    """The configuration's test mazes (from ``data_seed``; no dataset needed)."""
+    return tr.sample_levels(jax.random.key(2 * data["data_seed"] + 2), data["test_mazes"], config.env_params())
 
 
 def checkpoint_path(cache_dir: Path, config: tr.Planner3DConfig, data: Mapping[str, int], seeds, width) -> Path:
@@ -228,10 +232,10 @@ def evaluation_program(config: tr.Planner3DConfig, key: jax.Array):
     return jax.vmap(lambda p, lv, opt: tr.evaluate(p, config, lv, opt, key), in_axes=(0, None, None))
 
 
-def random_policy(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array) -> tuple[float, float]:
+def random_policy(config: tr.Planner3DConfig, levels: tr.Levels, optimal: jax.Array, key: jax.Array) -> tuple[float, float]:
     """Success and ``training3d.progress`` of a uniformly random policy on ``levels``
-    (chance level): the same episodes as the planners' rollouts, with each action drawn
-    uniformly."""
+    (chance level; ``optimal`` the oracle's steps from each start): the same episodes as the
+    planners' rollouts, with each action drawn uniformly."""
     from envs.maze3d import Maze3D
 
     params = config.env_params()
@@ -256,11 +260,11 @@ def random_policy(config: tr.Planner3DConfig, levels: tr.Levels, key: jax.Array)
         return success, st.pose
 
     @jax.jit
-    def run(levels):
+    def run(levels, optimal):
         success, ends = jax.vmap(one)(jnp.arange(levels.count), levels.walls, levels.target, levels.start)
-        return success.mean(), tr.progress(tr.optimal_steps(config, levels), tr.optimal_steps(config, levels, ends))
+        return success.mean(), tr.progress(optimal, tr.optimal_steps(config, levels, ends))
 
-    success, headway = jax.device_get(run(levels))
+    success, headway = jax.device_get(run(levels, optimal))
     return float(success), float(headway)
 
 
@@ -307,7 +311,7 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     t = time.perf_counter()
     ev = jax.device_get(map_seed_batches(eval_compiled, state.best_params, levels, optimal, width=width))
     rollout_s = time.perf_counter() - t
-    chance, chance_progress = random_policy(config, levels, rollout_key)
+    chance, chance_progress = random_policy(config, levels, optimal, rollout_key)
     ctx.progress(f"rollouts on {levels.count} mazes ({rollout_s:.1f}s): success {np.mean(ev.success):.3f}, "
                  f"progress {np.mean(ev.progress):.3f} (random policy {chance:.3f}, {chance_progress:.3f})")
 
