@@ -7,7 +7,9 @@
         the seeds' own start with every value-kernel weight (q_value_kernel) raised by delta;
     python -m benchmarks.vin_plateau graft 0 2 --groups q_value_kernel q_reward_kernel
         seed 0's start (and batch order) with those parameter groups taken from seed 2's,
-        beside seed 0's own start (each group named by a piece of its parameter path).
+        beside seed 0's own start (each group named by a piece of its parameter path);
+    python -m benchmarks.vin_plateau scale 0 1 2 --factor 0
+        the seeds' own start with the policy layer's initial weights multiplied by factor.
 
 Both train VIN on calvin-2d's fully observable mazes with whole-episode batches (the
 fo-thesis network: hidden 150, K = 40, batch 128, Adam 5e-3) through the suite's own
@@ -35,11 +37,12 @@ OPTIONS = {"train_mazes": 2000, "val_mazes": 200, "test_mazes": 200, "curve_maze
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("mode", choices=("swap", "shift", "graft"))
+    ap.add_argument("mode", choices=("swap", "shift", "graft", "scale"))
     ap.add_argument("seeds", type=int, nargs="+")
     ap.add_argument("--mazes", type=int, default=OPTIONS["train_mazes"])
     ap.add_argument("--epochs", type=int, default=OPTIONS["epochs"])
     ap.add_argument("--delta", type=float, default=0.01)
+    ap.add_argument("--factor", type=float, default=0.0)
     ap.add_argument("--groups", nargs="+", default=["q_value_kernel"])
     ap.add_argument("--cache", type=Path, default=None)
     args = ap.parse_args()
@@ -68,6 +71,11 @@ def main() -> None:
         params = jax.tree_util.tree_map_with_path(graft, state.params)
         state = restart(params, seed_key=jnp.stack([state.seed_key[0], state.seed_key[0]]))
         runs = [f"seed {seeds[0]} with seed {seeds[1]}'s {', '.join(args.groups)}", f"seed {seeds[0]} as drawn"]
+    elif args.mode == "scale":
+        params = jax.tree_util.tree_map_with_path(
+            lambda path, x: x * args.factor if "['policy'" in jax.tree_util.keystr(path) else x, state.params)
+        state = restart(params)
+        runs = [f"seed {s}, policy layer x {args.factor}" for s in seeds]
     else:
         params = jax.tree_util.tree_map_with_path(
             lambda path, x: x + args.delta if "q_value_kernel" in jax.tree_util.keystr(path) else x, state.params)
