@@ -208,12 +208,29 @@ def test_rl_baselines_train_with_the_near_target_relaxation_and_test_on_fresh_ma
 
 @pytest.mark.parametrize("options", [{"channels": [8, 8]}, {"epochs": 0}, {"loss": "other"}, {"bogus": 1},
                                      {"image_width": 30}, {"dropout": 1.5}, {"maze-3x3": {"epochs": "x"}},
-                                     {"motion_init_std": -1.0}])
+                                     {"motion_init_std": -1.0}, {"cnn_encoder_channels": []},
+                                     {"cnn_decoder_channels": [8, 0]}, {"cnn_hidden": 0}])
 def test_bad_options_are_config_errors(options):
     from jaxplan.planners import suite3d
 
     with pytest.raises(ConfigError):
         suite3d.validate_configuration(_cfg(**options))
+
+
+def test_cnn_options_size_the_cnn_backbone_and_stay_out_of_the_lpn_runs_keys():
+    from jaxplan.planners import suite3d
+
+    layers = {"cnn_encoder_channels": [8, 16], "cnn_hidden": 24, "cnn_decoder_channels": [16, 4]}
+    cnn = dataclasses.replace(_cfg(**layers), variant="cnn")
+    config, _ = suite3d.planner_config(cnn)
+    nav = config.model()
+    assert (nav.backbone.encoder_channels, nav.backbone.hidden, nav.backbone.decoder_channels) == ((8, 16), 24, (16, 4))
+    assert suite3d.resume_options(cnn) == layers
+    # An LPN run ignores them, so its resume key is that of the same options without them.
+    assert suite3d.resume_options(_cfg(**layers, epochs=3)) == suite3d.resume_options(_cfg(epochs=3)) == {"epochs": 3}
+    default, _ = suite3d.planner_config(dataclasses.replace(_cfg(), variant="cnn"))
+    backbone = default.model().backbone
+    assert backbone.decoder_channels == type(backbone).decoder_channels  # the thesis' defaults
 
 
 # ----------------------------------------------------------------------------- oracle

@@ -68,7 +68,10 @@ def make_navigator(config: Any, lattice: PlanningGrid, env_params: Any) -> Navig
                            map_channels=tuple(c.channels[2:]), group_norm=c.group_norm, dropout=c.dropout,
                            window=c.window)
     else:
-        backbone = cnn_backbone_for(env_params, lattice, group_norm=c.group_norm, dropout=c.dropout, window=c.window)
+        layers = {k: v for k, v in (("encoder_channels", c.cnn_encoder_channels), ("hidden", c.cnn_hidden),
+                                    ("decoder_channels", c.cnn_decoder_channels)) if v is not None}
+        backbone = cnn_backbone_for(env_params, lattice, group_norm=c.group_norm, dropout=c.dropout, window=c.window,
+                                    **layers)
     planner = make_model(c.algorithm, embodied=True, iterations=c.iterations, hidden=c.hidden,
                          vin_q_channels=c.vin_q_channels, gppn_kernel=c.gppn_kernel, gamma=c.gamma,
                          motion_size=MOTION_SIZE, motion_init_std=c.motion_init_std)

@@ -78,10 +78,13 @@ DATA_OPTIONS = {"train_trajectories": 1000, "val_trajectories": 200, "test_mazes
 CONFIG_OPTIONS = ("loss", "epochs", "iterations", "hidden", "channels", "height_bins", "window", "dropout",
                   "group_norm", "image_width", "image_height", "vin_q_channels", "gppn_kernel", "learning_rate",
                   "lr_schedule", "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps",
-                  "rollout_batch", "motion_init_std")
+                  "rollout_batch", "motion_init_std", "cnn_encoder_channels", "cnn_hidden", "cnn_decoder_channels")
+# Options only one backbone reads: a configuration of another backbone leaves them out of its
+# resume key, so that sizing the CNN does not redo the LPN's runs.
+BACKBONE_OPTIONS = {"cnn": ("cnn_encoder_channels", "cnn_hidden", "cnn_decoder_channels")}
 _POSITIVE_INT = {"train_trajectories", "val_trajectories", "test_mazes", "epochs", "iterations", "hidden",
                  "height_bins", "window", "image_width", "image_height", "vin_q_channels", "gppn_kernel",
-                 "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch"}
+                 "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch", "cnn_hidden"}
 
 
 def _options_for(cfg: Configuration) -> dict[str, Any]:
@@ -99,6 +102,9 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
                                 or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in v)):
             raise ConfigError(f"{cfg.suite}: option channels must be a list of 4 positive integers "
                               f"(image encoder x 2, map encoder x 2), got {v!r}")
+        if k in ("cnn_encoder_channels", "cnn_decoder_channels") and (
+                not isinstance(v, list) or not v or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in v)):
+            raise ConfigError(f"{cfg.suite}: option {k} must be a non-empty list of positive integers, got {v!r}")
         if k == "motion_init_std" and (isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0):
             raise ConfigError(f"{cfg.suite}: option motion_init_std must be a number >= 0, got {v!r}")
         if k in ("learning_rate", "dropout") and (isinstance(v, bool) or not isinstance(v, (int, float))
@@ -116,7 +122,10 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
 
 def resume_options(cfg: Configuration) -> dict[str, Any]:
     """What a configuration runs with (the runner's resume key)."""
-    return rl_config(cfg)[1] if cfg.algorithm in RL_AGENTS else _options_for(cfg)
+    if cfg.algorithm in RL_AGENTS:
+        return rl_config(cfg)[1]
+    others = {k for b, names in BACKBONE_OPTIONS.items() if b != cfg.variant for k in names}
+    return {k: v for k, v in _options_for(cfg).items() if k not in others}
 
 
 def _check_names(cfg: Configuration) -> None:
@@ -132,8 +141,9 @@ def planner_config(cfg: Configuration) -> tuple[tr.Planner3DConfig, dict[str, in
     _check_names(cfg)
     opts = _options_for(cfg)
     fields = {k: opts[k] for k in CONFIG_OPTIONS if k in opts}
-    if "channels" in fields:
-        fields["channels"] = tuple(fields["channels"])
+    for k in ("channels", "cnn_encoder_channels", "cnn_decoder_channels"):
+        if k in fields:
+            fields[k] = tuple(fields[k])
     if "learning_rate" in fields:
         fields["learning_rate"] = float(fields["learning_rate"])
     for k in ("dropout", "motion_init_std"):

@@ -74,6 +74,10 @@ class Planner3DConfig:
     iterations: Optional[int] = None
     hidden: int = 80  # the planners' hidden layer (thesis: 80 for MiniWorld)
     channels: tuple[int, ...] = (80, 80, 80, 40)  # image encoder x 2, map encoder x 2 (thesis)
+    # The CNN backbone's layers (``lpn.CNNBackbone``; None: its defaults, the thesis').
+    cnn_encoder_channels: Optional[tuple[int, ...]] = None
+    cnn_hidden: Optional[int] = None
+    cnn_decoder_channels: Optional[tuple[int, ...]] = None
     height_bins: int = 3
     window: Optional[int] = None  # None: the size's default (all frames for 3 x 3)
     dropout: float = 0.0
@@ -114,10 +118,16 @@ class Planner3DConfig:
             raise ConfigError(f"loss_terms must include 'lq' and be among {LOSS_TERMS}, got {self.loss_terms}")
         if len(self.channels) != 4:
             raise ConfigError(f"channels must be 4 numbers (image encoder x 2, map encoder x 2), got {self.channels}")
+        for name in ("cnn_encoder_channels", "cnn_decoder_channels"):
+            value = getattr(self, name)
+            if value is not None and (len(value) < 1 or any(int(c) < 1 for c in value)):
+                raise ConfigError(f"{name} must be one or more positive numbers, got {value}")
         return dataclasses.replace(
             self,
             loss_terms=tuple(t for t in LOSS_TERMS if t in self.loss_terms),
             channels=tuple(int(c) for c in self.channels),
+            cnn_encoder_channels=None if self.cnn_encoder_channels is None else tuple(int(c) for c in self.cnn_encoder_channels),
+            cnn_decoder_channels=None if self.cnn_decoder_channels is None else tuple(int(c) for c in self.cnn_decoder_channels),
             iterations=self.iterations if self.iterations is not None
             else DEFAULT_ITERATIONS[self.algorithm].get(self.size, 10 * self.size),
             window=self.window if self.window is not None else DEFAULT_WINDOW.get(self.size),
