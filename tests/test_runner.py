@@ -99,6 +99,7 @@ def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
     assert second["configurations"] == ["momentum/easy/a", "momentum/hard/a"]
     assert second["started"] == resumed["provenance"]["started"] and first["started"] <= second["started"]
     assert all(s["git_commit"] == resumed["provenance"]["git_commit"] and "cpu" in s for s in (first, second))
+    assert all(s["native_cpu_kernels"] == resumed["provenance"]["device"]["native_cpu_kernels"] for s in (first, second))
     assert [s["configurations"] for s in fresh["provenance"]["segments"]] == [first["configurations"]
                                                                               + second["configurations"]]
 

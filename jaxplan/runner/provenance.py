@@ -107,7 +107,9 @@ def provenance(argv: list[str] | None = None) -> dict[str, Any]:
 
 def segment(prov: dict[str, Any]) -> dict[str, Any]:
     """What identifies one invocation among those that built a result (its resumed
-    segments): when it started, the commit and dirty flag it ran, the machine, the command."""
+    segments): when it started, the commit and dirty flag it ran, the machine (with whether
+    the native CPU kernels ran: they change speed and float rounding), the command."""
     dev = prov.get("device", {})
     return {"started": prov.get("started"), "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"),
-            "cpu": dev.get("cpu"), "device_kind": dev.get("device_kind"), "command": prov.get("command")}
+            "cpu": dev.get("cpu"), "device_kind": dev.get("device_kind"),
+            "native_cpu_kernels": dev.get("native_cpu_kernels"), "command": prov.get("command")}
