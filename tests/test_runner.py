@@ -285,6 +285,24 @@ def test_a_partial_file_of_another_shape_is_a_one_line_error(suite_file, tmp_pat
     assert r.returncode == 0, r.stderr
 
 
+def test_a_partial_file_of_other_seeds_is_kept_and_named(suite_file, tmp_path):
+    """A sweep with other seeds would overwrite the unfinished one's partial file at its
+    first finished configuration: it stops before anything trains, naming those seeds."""
+    from jaxplan.errors import UserError
+
+    d = tmp_path / "out" / "fixture" / "smoke"
+    d.mkdir(parents=True)
+    entry = {"metrics": [{"loss": 1.0}], "compile_seconds": 1.0, "run_seconds": 2.0, "key": "k"}
+    other = json.dumps({"fingerprint": res.fingerprint("smoke", [5]), "seeds": [5],
+                        "configurations": {"sgd/easy/a": entry}})
+    (d / ".partial-smoke.json").write_text(other)
+    with pytest.raises(UserError, match=r"holds 1 finished configurations .* other seeds \(seeds 5\).*--fresh"):
+        _run(suite_file, tmp_path / "out")
+    assert (d / ".partial-smoke.json").read_text() == other and not (d / "results.json").exists()
+    _run(suite_file, tmp_path / "out", fresh=True)  # --fresh discards it
+    assert not (d / ".partial-smoke.json").exists() and (d / "results.json").exists()
+
+
 def test_an_unwritable_output_is_found_before_anything_trains(suite_file, tmp_path):
     out = tmp_path / "out"
     (out / "fixture" / "smoke" / "table.md").mkdir(parents=True)  # not a file: cannot be replaced

@@ -158,7 +158,7 @@ def run_suite(
     ctx = Context(out_dir=out_dir, cache_dir=cache, log=log, fresh=fresh, segment=this_segment)
     seeds_used = configs[0].seeds
     fp = res.fingerprint(preset_name, seeds_used)
-    partial = res.PartialRun(out_dir, preset_name, fp, fresh=fresh)
+    partial = res.PartialRun(out_dir, preset_name, fp, fresh=fresh, seeds=seeds_used)
     keys = {c.label: configuration_key(module, c) for c in configs}
     partial.keep_matching(keys)
     t_start = time.perf_counter()

@@ -106,10 +106,15 @@ class PartialRun:
     """Finished configurations of an interrupted sweep, kept beside the results; each entry
     carries its ``configuration_key``."""
 
-    def __init__(self, out_dir: Path, preset: str, fp: str, fresh: bool = False):
-        """``fresh``: forget (and remove) what an earlier sweep left."""
+    def __init__(self, out_dir: Path, preset: str, fp: str, fresh: bool = False, seeds: Sequence[int] = ()):
+        """``fresh``: forget (and remove) what an earlier sweep left. A file left by a sweep
+        of the preset with other seeds (another fingerprint) is a UserError unless
+        ``fresh``: this sweep's first finished configuration would replace it, losing that
+        sweep's finished work. ``seeds`` (this sweep's) are written beside the entries so
+        that the error can name them."""
         self.path = out_dir / f".partial-{preset}.json"
         self.fp = fp
+        self.seeds = [int(s) for s in seeds]
         self.done: dict[str, dict[str, Any]] = {}
         if fresh:
             self.clear()
@@ -123,6 +128,12 @@ class PartialRun:
                                 "another shape); remove it, or rerun with --fresh to start the sweep over")
             if data.get("fingerprint") == fp:
                 self.done = data["configurations"]
+            elif data["configurations"]:
+                theirs = data.get("seeds")
+                named = f" (seeds {', '.join(str(x) for x in theirs)})" if isinstance(theirs, list) and theirs else ""
+                raise UserError(f"{self.path} holds {len(data['configurations'])} finished configurations of a sweep of "
+                                f"preset {preset!r} with other seeds{named}; run it with those seeds to resume it, or "
+                                "with --fresh to discard it")
 
     def keep_matching(self, keys: Mapping[str, str]) -> None:
         """Forget finished configurations whose key differs from ``keys[label]`` (or that
@@ -131,7 +142,7 @@ class PartialRun:
 
     def add(self, label: str, entry: Mapping[str, Any]) -> None:
         self.done[label] = dict(entry)
-        atomic_write_text(self.path, to_json({"fingerprint": self.fp, "configurations": self.done}))
+        atomic_write_text(self.path, to_json({"fingerprint": self.fp, "seeds": self.seeds, "configurations": self.done}))
 
     def clear(self) -> None:
         try:
