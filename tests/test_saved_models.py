@@ -154,6 +154,40 @@ def test_a_saved_calvin_planner_is_evaluated_and_rendered_from_the_cli(capsys, t
     assert capture.read()[0] and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) >= 2  # the start and a step at least
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("suite_name, metric", [("vin-gridworld", "rollout_success"), ("gppn-protocol", "pct_success")])
+def test_saved_gridworld_planners_are_evaluated_and_rendered_from_the_cli(capsys, tmp_path, suite_name, metric):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    assert cli_here(capsys, "bench", suite_name, "--preset", "smoke", "--out", str(out), "--cache", str(cache))[0] == 0
+    run = out / suite_name / "smoke"
+    records = json.loads((run / "results.json").read_text())["records"]
+    recorded = {r["seed"]: r["metrics"][metric] for r in records}
+    assert max(recorded.values()) > 0  # the smoke run learns, so equal numbers say something
+
+    status, text, err = cli_here(capsys, "evaluate", str(run), "--cache", str(cache))
+    assert status == 0, err
+    assert f"{metric} " in text and f"seed 0: {recorded[0]:.4f}" in text and "equal to the recorded values" in text
+    status, text, err = cli_here(capsys, "render", str(run), "--cache", str(cache), "--out", str(tmp_path / "v"))
+    assert status == 0, err
+    name = records[0]["algorithm"] + "__" + records[0]["setting"] + "__" + records[0]["variant"]
+    assert cv2.imread(str(tmp_path / "v" / f"{name}.png")) is not None
+    capture = cv2.VideoCapture(str(tmp_path / "v" / f"{name}.mp4"))
+    assert capture.read()[0] and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) >= 2  # the start and a move at least
+
+
+def test_a_gridworld_walk_stops_at_the_target_or_an_illegal_move():
+    from envs import grid
+    from jaxplan.planners.saved_gridworld import walk
+
+    walls = np.zeros((4, 4), bool)
+    walls[1, 2] = True
+    east = int(np.flatnonzero((grid.MOVES[:8] == (0, 1)).all(axis=1))[0])
+    actions = np.full((4, 4), east)
+    assert walk(walls, (0, 3), actions, (0, 0), 10, corner_rule=False) == [(0, 0), (0, 1), (0, 2), (0, 3)]
+    assert walk(walls, (3, 3), actions, (1, 0), 10, corner_rule=False) == [(1, 0), (1, 1)]  # (1, 2) is a wall
+    assert walk(walls, (3, 3), actions, (2, 0), 2, corner_rule=False) == [(2, 0), (2, 1), (2, 2)]  # the limit
+
+
 CALVIN3D_SUITE = '''
 name = "calvin-3d-saved"
 description = "a tiny CALVIN + LPN and A2C on 3D mazes whose models are saved"

@@ -37,6 +37,9 @@ its destination is free; true: the project's corner rule, ``envs.grid.legal_move
 costs ("euclidean", Tamar et al.'s, the default on obstacle grids, or "unit", the GPPN
 authors', the default on the mazes), lr_schedule ("constant", or "cosine": decay to 0
 over all updates).
+
+The last epoch's parameters are kept (``RUN/models/``); ``jaxplan evaluate`` and ``jaxplan
+render`` use them (``saved_gridworld``).
 """
 
 from __future__ import annotations
@@ -399,3 +402,17 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
     save_models(ctx.out_dir, cfg.label, {"params": state.params, "opt_state": state.opt_state}, configuration_meta(cfg))
     return ConfigurationResult(metrics=metrics, compile_seconds=compile_s, run_seconds=float(np.sum(epoch_seconds)) + eval_s,
                                extras=extras)
+
+
+def evaluate_saved(run_dir: Path, label: str, *, cache_dir: Path, episodes_seed: int | None = None) -> dict[str, Any]:
+    """``jaxplan evaluate``: the saved planners' table metric (``saved_gridworld.evaluate_saved``)."""
+    from jaxplan.planners import saved_gridworld
+
+    return saved_gridworld.evaluate_saved(run_dir, label, cache_dir=cache_dir, episodes_seed=episodes_seed)
+
+
+def render_saved(run_dir: Path, label: str, out_dir: Path, *, cache_dir: Path, episodes_seed: int | None = None) -> list[Path]:
+    """``jaxplan render``: seed 0's maps and walk on the first test map (``saved_gridworld.render_saved``)."""
+    from jaxplan.planners import saved_gridworld
+
+    return saved_gridworld.render_saved(run_dir, label, out_dir, cache_dir=cache_dir, episodes_seed=episodes_seed)
