@@ -296,7 +296,7 @@ def test_a_partial_file_of_other_seeds_is_kept_and_named(suite_file, tmp_path):
     other = json.dumps({"fingerprint": res.fingerprint("smoke", [5]), "seeds": [5],
                         "configurations": {"sgd/easy/a": entry}})
     (d / ".partial-smoke.json").write_text(other)
-    with pytest.raises(UserError, match=r"holds 1 finished configurations .* other seeds \(seeds 5\).*--fresh"):
+    with pytest.raises(UserError, match=r"holds 1 finished configurations of another sweep .*other seeds \(seeds 5\).*--fresh"):
         _run(suite_file, tmp_path / "out")
     assert (d / ".partial-smoke.json").read_text() == other and not (d / "results.json").exists()
     _run(suite_file, tmp_path / "out", fresh=True)  # --fresh discards it

@@ -107,8 +107,8 @@ class PartialRun:
     carries its ``configuration_key``."""
 
     def __init__(self, out_dir: Path, preset: str, fp: str, fresh: bool = False, seeds: Sequence[int] = ()):
-        """``fresh``: forget (and remove) what an earlier sweep left. A file left by a sweep
-        of the preset with other seeds (another fingerprint) is a UserError unless
+        """``fresh``: forget (and remove) what an earlier sweep left. A file left by another
+        sweep of the preset (another fingerprint: other seeds) is a UserError unless
         ``fresh``: this sweep's first finished configuration would replace it, losing that
         sweep's finished work. ``seeds`` (this sweep's) are written beside the entries so
         that the error can name them."""
@@ -131,9 +131,9 @@ class PartialRun:
             elif data["configurations"]:
                 theirs = data.get("seeds")
                 named = f" (seeds {', '.join(str(x) for x in theirs)})" if isinstance(theirs, list) and theirs else ""
-                raise UserError(f"{self.path} holds {len(data['configurations'])} finished configurations of a sweep of "
-                                f"preset {preset!r} with other seeds{named}; run it with those seeds to resume it, or "
-                                "with --fresh to discard it")
+                raise UserError(f"{self.path} holds {len(data['configurations'])} finished configurations of another "
+                                f"sweep of preset {preset!r} (other seeds{named}, or an older file format); run it with "
+                                "those seeds to resume it, or with --fresh to discard it")
 
     def keep_matching(self, keys: Mapping[str, str]) -> None:
         """Forget finished configurations whose key differs from ``keys[label]`` (or that
