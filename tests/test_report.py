@@ -197,3 +197,8 @@ def test_a_table_describes_its_preset_as_run_once_the_suite_file_has_changed():
     line = preset_lines(fewer, suite, "cpu")[0]
     assert "as this run ran it: ppo, soap on reacher (default), seeds 0" in line
     assert suite.presets["cpu"].description not in line
+    # the same configurations run with other options than the suite file's now
+    check = suite.presets["lstm-check"]
+    assert preset_lines(same, suite, "lstm-check", dict(check.options))[0].endswith(f"{check.description}.")
+    other = {**check.options, "total_steps": 1}
+    assert "as this run ran it: ppo-lstm on reacher" in preset_lines(same, suite, "lstm-check", other)[0]

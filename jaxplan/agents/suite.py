@@ -298,12 +298,13 @@ def profile_scores(records: Sequence[Mapping[str, Any]], suite: Any) -> tuple[di
     return {a: list(t.values()) for a, t in scores.items()}, "normalised score"
 
 
-def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: str) -> str:
+def format_table(records: Sequence[Mapping[str, Any]], suite: Any, preset_name: str,
+                 ran_options: Mapping[str, Any] | None = None) -> str:
     """The runner's table (measured beside published, intervals, probability of
     improvement), then normalised scores (thesis, tab:ppoem/scores_normalised) per agent
     and setting with intervals, aggregated over settings (mean and IQM), beside the thesis'
     own normalised scores."""
-    text = report.generic_table(list(records), suite, preset_name)
+    text = report.generic_table(list(records), suite, preset_name, ran_options)
     scores, anchors = normalised_scores(records)
     if len(scores) < 2:  # a score against the best of one agent says nothing
         return text

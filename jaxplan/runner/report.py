@@ -98,13 +98,20 @@ INTERVALS_NOTE = (
 )
 
 
-def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str) -> list[str]:
+def _plain(x: Any) -> Any:
+    return json.loads(json.dumps(x))
+
+
+def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str,
+                 ran_options: Mapping[str, Any] | None = None) -> list[str]:
     """The table's line on its preset: the suite file's description while the preset still
-    runs the records' configurations; once it has changed, what the records themselves say
-    was run (a table describes its run, not the preset's later form)."""
+    runs the records' configurations with the options the run used (``ran_options``, from
+    its provenance; not compared when None); once it has changed, what the records
+    themselves say was run (a table describes its run, not the preset's later form)."""
     p = suite.presets.get(preset)
     ran = sorted({(r["algorithm"], r["setting"], r["variant"]) for r in records})
-    if p is not None and p.description and ran == sorted(set(p.configurations)):
+    same_options = ran_options is None or (p is not None and _plain(dict(ran_options)) == _plain(dict(p.options)))
+    if p is not None and p.description and ran == sorted(set(p.configurations)) and same_options:
         return [f"Preset `{preset}`: {p.description}.", ""]
     if p is None:
         return []
@@ -115,7 +122,8 @@ def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str) 
             "results.json holds the options this run used.", ""]
 
 
-def generic_table(records: list[dict[str, Any]], suite: Any, preset: str) -> str:
+def generic_table(records: list[dict[str, Any]], suite: Any, preset: str,
+                  ran_options: Mapping[str, Any] | None = None) -> str:
     """One row per (setting, algorithm, variant): the table metric (mean, IQM and the
     interval of the mean over seeds, or mean +- std where ``[table] intervals = false``)
     beside the published number, then the other metrics; then the probability that the
@@ -140,7 +148,7 @@ def generic_table(records: list[dict[str, Any]], suite: Any, preset: str) -> str
         "",
         suite.description,
         "",
-        *preset_lines(records, suite, preset),
+        *preset_lines(records, suite, preset, ran_options),
         note,
         "",
         "| " + " | ".join(head) + " |",
@@ -259,9 +267,17 @@ def _options(doc: Mapping[str, Any], suite: Any) -> dict[str, Any]:
 
 
 def format_table(doc: Mapping[str, Any], suite: Any) -> str:
+    """The suite module's ``format_table(records, suite, preset[, ran_options])`` or
+    ``generic_table``; ``ran_options``: the preset options the run recorded."""
     records = list(doc["records"])
+    prov = doc.get("provenance") or {}
+    ran = prov.get("preset_options") if isinstance(prov.get("preset_options"), Mapping) else None
     formatter = getattr(suite.module, "format_table", None)
-    return formatter(records, suite, doc["preset"]) if callable(formatter) else generic_table(records, suite, doc["preset"])
+    if not callable(formatter):
+        return generic_table(records, suite, doc["preset"], ran)
+    if "ran_options" in inspect.signature(formatter).parameters:
+        return formatter(records, suite, doc["preset"], ran_options=ran)
+    return formatter(records, suite, doc["preset"])
 
 
 def write_figures(doc: Mapping[str, Any], suite: Any, out_dir: Path) -> None:
