@@ -87,6 +87,11 @@ _POSITIVE_INT = {"train_trajectories", "val_trajectories", "test_mazes", "epochs
                  "trajectories_per_batch", "samples_per_batch", "frame_budget", "max_steps", "rollout_batch", "cnn_hidden"}
 
 
+def _positive_ints(v: Any) -> bool:
+    """Whether ``v`` is a non-empty list of positive integers (a layer-width option)."""
+    return isinstance(v, list) and bool(v) and all(not isinstance(c, bool) and isinstance(c, int) and c >= 1 for c in v)
+
+
 def _options_for(cfg: Configuration) -> dict[str, Any]:
     """A planner's options (``Configuration.layered_options``), names and values checked."""
     merged = cfg.layered_options(ALGORITHMS, SETTINGS)
@@ -98,12 +103,10 @@ def _options_for(cfg: Configuration) -> dict[str, Any]:
             raise ConfigError(f"{cfg.suite}: option {k} must be a positive integer, got {v!r}")
         if k == "data_seed" and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
             raise ConfigError(f"{cfg.suite}: option data_seed must be a non-negative integer, got {v!r}")
-        if k == "channels" and (not isinstance(v, list) or len(v) != 4
-                                or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in v)):
+        if k == "channels" and not (_positive_ints(v) and len(v) == 4):
             raise ConfigError(f"{cfg.suite}: option channels must be a list of 4 positive integers "
                               f"(image encoder x 2, map encoder x 2), got {v!r}")
-        if k in ("cnn_encoder_channels", "cnn_decoder_channels") and (
-                not isinstance(v, list) or not v or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in v)):
+        if k in ("cnn_encoder_channels", "cnn_decoder_channels") and not _positive_ints(v):
             raise ConfigError(f"{cfg.suite}: option {k} must be a non-empty list of positive integers, got {v!r}")
         if k == "motion_init_std" and (isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0):
             raise ConfigError(f"{cfg.suite}: option motion_init_std must be a number >= 0, got {v!r}")

@@ -270,8 +270,7 @@ def format_table(doc: Mapping[str, Any], suite: Any) -> str:
     """The suite module's ``format_table(records, suite, preset[, ran_options])`` or
     ``generic_table``; ``ran_options``: the preset options the run recorded."""
     records = list(doc["records"])
-    prov = doc.get("provenance") or {}
-    ran = prov.get("preset_options") if isinstance(prov.get("preset_options"), Mapping) else None
+    ran = _options(doc, suite)  # the suite file's own when the run recorded none: nothing to compare
     formatter = getattr(suite.module, "format_table", None)
     if not callable(formatter):
         return generic_table(records, suite, doc["preset"], ran)
