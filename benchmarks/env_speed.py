@@ -32,7 +32,10 @@ degree steps, as Maze3D-v0's) with the same rooms and image size, one environmen
 Python loop of random actions for ``miniworld_steps`` steps, each step's RGB observation
 and its depth render (``render_depth``) making one RGB-D frame:
 ``miniworld_frames_per_second`` and ``ratio_to_miniworld`` (ours / MiniWorld). Where
-MiniWorld cannot run, the record's note says why.
+MiniWorld cannot run, the record's note says why. On CPU, with the native kernels built,
+the same rollout is also timed traced with the XLA renderer (``JAXPLAN_NATIVE=0``), the
+baseline of the native one in the same process: ``steps_per_second_xla_renderer`` and
+``ratio_to_xla_renderer`` (native / XLA).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import jax.numpy as jnp
 
 from envs.spaces import Discrete
 from jaxplan.errors import ConfigError
+from jaxplan.kernels import _native
 from jaxplan.runner.api import Configuration, ConfigurationResult, RunContext
 
 ALGORITHMS = ("random",)
@@ -245,6 +249,13 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         for m in metrics:
             m.update(gymnasium_steps_per_second=gym_sps, ratio_to_gymnasium=sps / gym_sps)
     extras = {}
+    if name == "Maze3D-v0" and _native.enabled():
+        # the baseline in the same process: the same rollout traced with the XLA renderer
+        with _native.turned_off():
+            xla = ctx.run_seeds(make_rollout(env, params, batch, steps), cfg.seeds, repeats=repeats)
+        for m in metrics:
+            m.update(steps_per_second_xla_renderer=batch * steps * n_seeds / xla.run_seconds,
+                     ratio_to_xla_renderer=xla.run_seconds / run.run_seconds)
     if name == "Maze3D-v0":
         mw = miniworld_frames_per_second(params.rooms, params.width, params.height, params.max_steps,
                                          options["miniworld_steps"])
@@ -312,6 +323,17 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             rows.append(f"| {s} | {first['metrics'][reference]:.0f} | " + " | ".join(ratios) + " |")
         return rows
 
+    if any("steps_per_second_xla_renderer" in r["metrics"] for r in records):
+        lines += [
+            "",
+            "The same steps with the 3D mazes' XLA renderer (`envs.maze3d_render.render_xla`,",
+            "traced with `JAXPLAN_NATIVE=0`) in place of the native CPU one, same run; in brackets",
+            "the native renderer's speed-up over it.",
+            "",
+        ]
+        lines += grid(lambda r: f"{_si(r['metrics']['steps_per_second_xla_renderer'])} "
+                                f"({r['metrics']['ratio_to_xla_renderer']:.1f}x)"
+                      if "steps_per_second_xla_renderer" in r["metrics"] else None)
     lines += against("gymnasium_steps_per_second", "ratio_to_gymnasium", 2, [
         "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
         "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",

@@ -38,8 +38,16 @@ coordinates (vertical panels along the face, a band and a baseboard in height); 
 one colour with a checker of ``FLOOR_TILE`` tiles (a per-pixel palette lookup, as the
 walls' per-column one, is a gather per pixel, the slowest part of the image; the walls
 already tell places apart); x- and y-facing faces are lit differently; brightness falls
-off with depth. All of it is elementwise ``jnp``
-(static shapes; the walk is a ``lax.fori_loop``), jit- and vmap-friendly.
+off with depth. ``render_xla`` is all elementwise ``jnp`` (static shapes; the walk is a
+``lax.fori_loop``), jit- and vmap-friendly, and runs on every platform.
+
+On CPU ``render_rgbd`` runs the same image as a native XLA FFI call
+(``jaxplan/kernels/native/maze3d_render.cc``: each column's walk once, then the pixels row
+by row from per-column and per-row quantities, the same float32 operations), since XLA:CPU
+spends tens of cycles a pixel on ``render_xla``'s fused selects. The two agree pixel for
+pixel but where XLA's fused multiply-adds round a pixel's colour to the next byte or move a
+pixel across a classification boundary (tested). ``JAXPLAN_NATIVE=0`` turns the native form
+off (read when a function is traced), as for the kernels.
 """
 
 from __future__ import annotations
@@ -49,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.maze3d_geometry import boundary, interval_index
+from jaxplan.kernels import _native
 
 # Wall face colours (RGB in [0, 1]): distinct hues, so that a face's colour hints at where it is.
 WALL_PALETTE = np.array(
@@ -71,6 +80,14 @@ FLOOR_TILE = 0.5
 X_FACE_LIGHT, Y_FACE_LIGHT = 1.0, 0.78  # faces whose normal is along x / y
 FOG_DISTANCE = 10.0  # brightness falls with depth (_fog)
 FOG_FLOOR = 0.45
+FLOOR_CHECKER = (0.86, 0.14)  # floor brightness: base + step * (checker parity)
+BOX_TOP_LIGHT = 1.15  # the box's top is its brightest face
+# The constants above in the order of the native renderer's ``Shading`` (maze3d_render.cc).
+SHADING = np.array(
+    [PANEL_WIDTH, PANEL_CONTRAST, *STRIPE, *BASEBOARD, FLOOR_TILE, X_FACE_LIGHT, Y_FACE_LIGHT, FOG_DISTANCE,
+     FOG_FLOOR, 1.0 - FOG_FLOOR, *FLOOR_CHECKER, BOX_TOP_LIGHT, *FLOOR_RGB, *CEILING_RGB, *BOX_RGB],
+    np.float32,
+)
 
 
 def focal_length(height: int, fov_y):
@@ -172,7 +189,27 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     ``walls`` (2R+1, 2R+1) bool layout, ``target`` (2,) the box centre on the floor;
     ``params`` a ``envs.maze3d.Maze3DParams`` (room_size, gap_size, wall_height, cam_height,
     fov_y, box_size, width, height). Depth is the z-depth t (module docstring), in world units.
+    The native renderer on CPU when it is built, ``render_xla`` elsewhere (module docstring).
     """
+    if not _native.enabled():
+        return render_xla(walls, pose, target, params)
+    return jax.lax.platform_dependent(walls, pose, target, params, cpu=render_native, default=render_xla)
+
+
+def render_native(walls: jax.Array, pose: jax.Array, target: jax.Array, params) -> tuple[jax.Array, jax.Array]:
+    """``render_xla``'s image by the native CPU renderer (``jaxplan.kernels._native.maze3d_render``)."""
+    xc, yc = camera_coordinates(params.width, params.height, params.fov_y)
+    theta = pose[2]
+    scalars = (pose[0], pose[1], jnp.cos(theta), jnp.sin(theta), target[0], target[1], params.room_size,
+               params.gap_size, params.wall_height, params.cam_height, params.box_size)
+    frame = jnp.stack([jnp.asarray(x, jnp.float32) for x in scalars])
+    camera = jnp.concatenate([xc, yc])
+    return _native.maze3d_render(jnp.asarray(walls, bool), frame, camera, WALL_PALETTE, SHADING,
+                                 params.width, params.height)
+
+
+def render_xla(walls: jax.Array, pose: jax.Array, target: jax.Array, params) -> tuple[jax.Array, jax.Array]:
+    """``render_rgbd``'s image in elementwise ``jnp`` (module docstring)."""
     W, H = params.width, params.height
     s, g = params.room_size, params.gap_size
     px, py, theta = pose[0], pose[1], pose[2]
@@ -219,10 +256,10 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     fx = px + t_plane[:, None] * dx[None, :]  # floor / ceiling point of each pixel
     fy = py + t_plane[:, None] * dy[None, :]
     checker = _parity(jnp.floor(fx / FLOOR_TILE) + jnp.floor(fy / FLOOR_TILE))
-    floor_shade = 0.86 + 0.14 * checker
+    floor_shade = FLOOR_CHECKER[0] + FLOOR_CHECKER[1] * checker
 
     box_side = jnp.where(bxn > byn, X_FACE_LIGHT, Y_FACE_LIGHT)  # (W,) lit like the walls
-    box_shade = jnp.where(bzn[:, None] > col_near[None, :], 1.15, box_side[None, :])  # top is brightest
+    box_shade = jnp.where(bzn[:, None] > col_near[None, :], BOX_TOP_LIGHT, box_side[None, :])
 
     # Fog by depth: a wall pixel's depth is its column's, a floor or ceiling pixel's its
     # row's, so their fog is computed per column and per row; a box pixel's depth is
@@ -241,4 +278,4 @@ def render_rgbd(walls: jax.Array, pose: jax.Array, target: jax.Array, params) ->
     return rgb, depth.astype(jnp.float32)
 
 
-__all__ = ["camera_coordinates", "cast_rays", "focal_length", "render_rgbd"]
+__all__ = ["camera_coordinates", "cast_rays", "focal_length", "render_native", "render_rgbd", "render_xla"]

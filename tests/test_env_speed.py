@@ -121,6 +121,22 @@ def test_table_compares_with_miniworld_where_measured() -> None:
     assert "| maze3d-3 | 200 | 0.5 | 32.0 |" in table
 
 
+def test_table_gives_the_xla_renderer_baseline_where_timed() -> None:
+    from benchmarks import env_speed
+
+    class Suite:
+        description = "d"
+
+    records = [
+        {"setting": "maze3d-8", "variant": f"batch-{b}", "compile_seconds": 1.0,
+         "metrics": {"steps_per_second": 100.0 * b, "steps_per_second_xla_renderer": 40.0 * b,
+                     "ratio_to_xla_renderer": 2.5}}
+        for b in (1, 64)
+    ]
+    table = env_speed.format_table(records, Suite(), "maze3d")
+    assert "| maze3d-8 | 40 (2.5x) | 2.56k (2.5x) |" in table and "JAXPLAN_NATIVE=0" in table
+
+
 def test_a_bad_count_fails_before_any_configuration_runs(tmp_path) -> None:
     import subprocess
     import sys

@@ -21,7 +21,8 @@ from envs.maze import wilson_maze
 from envs.maze3d import BACKWARD, DONE, FORWARD, TURN_LEFT, TURN_RIGHT, Maze3D, params_for_size
 from envs.maze3d_expert import dataset_cache_path, load_or_make_dataset, make_dataset, render_frames
 from envs.maze3d_lattice import lattice_distances, planning_grid
-from envs.maze3d_render import render_rgbd
+from envs.maze3d_render import render_native, render_rgbd, render_xla
+from jaxplan.kernels import _native
 
 SMALL = dict(width=16, height=12)  # small images where the claim does not need 80 x 60
 
@@ -158,6 +159,70 @@ def test_rgb_is_uint8_and_places_look_different() -> None:
     frames = [np.asarray(render(state.walls, state.pose.at[2].set(a), state.target)[0]) for a in np.linspace(-3, 3, 4)]
     assert all(f.dtype == np.uint8 and f.shape == (24, 32, 3) for f in frames)
     assert len({f.tobytes() for f in frames}) == 4
+
+
+def _poses_of_random_mazes(size: int, params, count: int, seed: int):
+    """``count`` states of random mazes, half of them turned to face their box (so that its
+    depth, occlusion and shading are drawn) and half at a random heading."""
+    states = jax.jit(jax.vmap(lambda k: Maze3D(size, num_levels=0).initial_state(k, params)))(
+        jax.random.split(jax.random.key(seed), count))
+    toward = jnp.arctan2(states.target[:, 1] - states.pose[:, 1], states.target[:, 0] - states.pose[:, 0])
+    anywhere = jax.random.uniform(jax.random.key(seed + 1), (count,), minval=-math.pi, maxval=math.pi)
+    heading = jnp.where(jnp.arange(count) % 2 == 0, toward, anywhere)
+    return states.walls, states.pose.at[:, 2].set(heading), states.target
+
+
+@pytest.mark.parametrize("size,width,height", [(3, 80, 60), (3, 37, 23), pytest.param(8, 80, 60, marks=pytest.mark.slow)])
+def test_native_renderer_draws_the_xla_renderers_frames(size, width, height) -> None:
+    """The CPU renderer (jaxplan/kernels/native/maze3d_render.cc) against the jnp one: the
+    same depth everywhere, colours within one byte (exp's rounding), on images whose width
+    is not a whole number of vectors too."""
+    assert _native.enabled(), "build it: python -m jaxplan.kernels.native"
+    params = small_params(size, width=width, height=height)
+    walls, poses, target = _poses_of_random_mazes(size, params, 48, seed=size * 100 + width)
+    draw = lambda render: jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda w, p, t: render(w, p, t, params)))(
+        walls, poses, target))
+    (rgb, depth), (rgb_x, depth_x) = draw(render_native), draw(render_xla)
+    assert rgb.dtype == np.uint8 and rgb.shape == (48, height, width, 3) and depth.shape == (48, height, width)
+    np.testing.assert_allclose(depth, depth_x, rtol=1e-6)
+    diff = np.abs(rgb.astype(int) - rgb_x.astype(int))
+    assert diff.max() <= 1 and (diff > 0).mean() < 1e-3
+    red = (rgb_x[..., 0] > 2 * rgb_x[..., 1].astype(int) + 20)  # the box (walls have no such red)
+    assert red.any(axis=(1, 2)).sum() >= 4  # the box is drawn in some frames (in others a wall hides it)
+
+
+def test_native_renderer_takes_any_batch_dimensions() -> None:
+    """One frame, a batch and a batch of batches (nested vmap) give the same images."""
+    params = small_params(3)
+    walls, poses, target = _poses_of_random_mazes(3, params, 6, seed=5)
+    one = lambda w, p, t: render_native(w, p, t, params)
+    flat = jax.jit(jax.vmap(one))(walls, poses, target)
+    nested = jax.jit(jax.vmap(jax.vmap(one)))(*(x.reshape((2, 3) + x.shape[1:]) for x in (walls, poses, target)))
+    single = jax.jit(one)(walls[4], poses[4], target[4])
+    for a, b in zip(flat, nested):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b).reshape(a.shape))
+    for a, b in zip(flat, single):
+        np.testing.assert_array_equal(np.asarray(a[4]), np.asarray(b))
+    shared = jax.jit(jax.vmap(one, in_axes=(None, 0, None)))(walls[0], poses, target[0])  # one layout for all
+    np.testing.assert_array_equal(np.asarray(shared[1][0]), np.asarray(flat[1][0]))
+
+
+def test_render_rgbd_calls_the_native_renderer_on_cpu_only() -> None:
+    """Lowered for CPU, the environment's renderer is the native call; traced with the
+    native forms turned off (JAXPLAN_NATIVE=0) or lowered for CUDA (jax.export, no GPU
+    needed) it is the jnp renderer."""
+    params = small_params(3)
+    walls, poses, target = _poses_of_random_mazes(3, params, 1, seed=2)
+    render = lambda: jax.jit(lambda w, p, t: render_rgbd(w, p, t, params))
+    args = (walls[0], poses[0], target[0])
+    assert _native.MAZE3D_RENDER_TARGET in render().lower(*args).as_text()
+    allow = [jax.export.DisabledSafetyCheck.custom_call(_native.MAZE3D_RENDER_TARGET)]
+    assert _native.MAZE3D_RENDER_TARGET not in jax.export.export(render(), platforms=["cuda"])(*args).mlir_module()
+    assert _native.MAZE3D_RENDER_TARGET in jax.export.export(render(), platforms=["cpu"], disabled_checks=allow)(
+        *args).mlir_module()
+    with _native.turned_off():
+        assert _native.MAZE3D_RENDER_TARGET not in render().lower(*args).as_text()
+    assert _native.MAZE3D_RENDER_TARGET in render().lower(*args).as_text()  # on again after the block
 
 
 # --------------------------------------------------------------------------- geometry and lattice

@@ -1,6 +1,7 @@
 """Native (C++, XLA FFI) CPU kernels of the engine (internal): the reverse pass of CALVIN's
 2D backup, the forward K-loop and reverse pass of its embodied (3D) backup in gradients,
-and the forward K-loop of the fixed-move 2D backup.
+the forward K-loop of the fixed-move 2D backup, and the first-person renderer of the 3D
+mazes.
 
 XLA:CPU compiles the forward backup well but not its reverse: the motion-kernel cotangent
 ``dP(a, d) = sum_s gN(a, s) V(s + d)`` is a reduction to 81 numbers per backup, which it
@@ -27,6 +28,12 @@ lanes in scratch that stays in the first cache levels; ``_engine`` uses it on CP
 forward loop of calls that are not differentiated, at batch 4 and more (same numbers, bit
 for bit).
 
+The 3D mazes' RGB-D frames (``envs.maze3d_render``) XLA:CPU renders as fused selects over
+every pixel; ``native/maze3d_render.cc`` walks each pixel column's ray once and fills the
+frame row by row from per-column and per-row quantities (the same float32 operations, so
+the same pixels as the XLA form up to the rounding of its fused multiply-adds).
+``envs.maze3d_render.render_rgbd`` uses it on CPU.
+
 Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
 ``native/*.cc`` against the FFI headers that jaxlib ships into
 ``native/libjaxplan_native.so``. ``JAXPLAN_NATIVE=0`` in the environment turns the native
@@ -39,6 +46,7 @@ import ctypes
 import os
 import subprocess
 import warnings
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import Optional
@@ -48,13 +56,15 @@ import jax.numpy as jnp
 import numpy as np
 
 HERE = Path(__file__).parent / "native"
-SOURCES = (HERE / "calvin_reverse.cc", HERE / "calvin_forward_3d.cc", HERE / "calvin_reverse_3d.cc", HERE / "moves_forward.cc")
+SOURCES = (HERE / "calvin_reverse.cc", HERE / "calvin_forward_3d.cc", HERE / "calvin_reverse_3d.cc", HERE / "moves_forward.cc",
+           HERE / "maze3d_render.cc")
 HEADERS = (HERE / "common.h",)
 LIBRARY = HERE / "libjaxplan_native.so"
 TARGET = "jaxplan_calvin_reverse_2d"
 TARGET_3D = "jaxplan_calvin_reverse_3d"
 FORWARD_3D_TARGET = "jaxplan_calvin_forward_3d"
 MOVES_TARGET = "jaxplan_moves_forward_2d"
+MAZE3D_RENDER_TARGET = "jaxplan_maze3d_render"
 
 
 def compile_command() -> list[str]:
@@ -82,7 +92,8 @@ def _load() -> bool:
         state = "is older than its sources" if LIBRARY.exists() else "is not built"
         warnings.warn(
             f"jaxplan: the native CPU kernels' library {state} (build it with `python -m jaxplan.kernels.native`,"
-            " which `make install` runs); CALVIN's 2D backward and the plain 2D backup use their slower XLA forms",
+            " which `make install` runs); CALVIN's 2D backward, the plain 2D backup and the 3D mazes' renderer"
+            " use their slower XLA forms",
             stacklevel=2,
         )
         return False
@@ -91,6 +102,7 @@ def _load() -> bool:
     jax.ffi.register_ffi_target(TARGET_3D, jax.ffi.pycapsule(lib.JaxplanCalvinReverse3D), platform="cpu")
     jax.ffi.register_ffi_target(FORWARD_3D_TARGET, jax.ffi.pycapsule(lib.JaxplanCalvinForward3D), platform="cpu")
     jax.ffi.register_ffi_target(MOVES_TARGET, jax.ffi.pycapsule(lib.JaxplanMovesForward2D), platform="cpu")
+    jax.ffi.register_ffi_target(MAZE3D_RENDER_TARGET, jax.ffi.pycapsule(lib.JaxplanMaze3DRender), platform="cpu")
     return True
 
 
@@ -114,6 +126,21 @@ def supports_3d(num_actions: int, orientations: int, kernel: tuple[int, int]) ->
 def enabled() -> bool:
     """Whether traced code takes the native path on CPU (library built, not turned off)."""
     return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load()
+
+
+@contextmanager
+def turned_off():
+    """``JAXPLAN_NATIVE=0`` while the block runs: what is traced inside takes the XLA forms
+    (to time them against the native ones in one process)."""
+    before = os.environ.get("JAXPLAN_NATIVE")
+    os.environ["JAXPLAN_NATIVE"] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["JAXPLAN_NATIVE"]
+        else:
+            os.environ["JAXPLAN_NATIVE"] = before
 
 
 def reverse_2d(Vs, reward, motion, coef, gV, accR, accG, accP, kernel: tuple[int, int], terminal: Optional[int],
@@ -195,3 +222,19 @@ def moves_forward_2d(v0, reward, coef, legal, iterations: int, moves: tuple):
     table = np.array([(0, 0, 0) if m is None else (1, int(m[0]), int(m[1])) for m in moves], np.int64).reshape(-1)
     call = jax.ffi.ffi_call(MOVES_TARGET, jax.ShapeDtypeStruct(v0.shape, v0.dtype), vmap_method="sequential")
     return call(v0, reward, coef, legal, iterations=np.int64(iterations), moves=table)
+
+
+def maze3d_render(walls, frame, camera, palette, shading, width: int, height: int):
+    """RGB-D frames of the 3D mazes (``native/maze3d_render.cc``): ``walls`` (..., n, n) bool,
+    ``frame`` (..., 11) (px, py, cos theta, sin theta, target x, y, room_size, gap_size,
+    wall_height, cam_height, box_size), ``camera`` (..., width + height) (x_u, then y_v);
+    ``palette`` (P, 3) and ``shading`` (``envs.maze3d_render.SHADING``) are constants.
+    Returns (rgb uint8 (..., height, width, 3), depth float32 (..., height, width))."""
+    if not _load():
+        raise RuntimeError("jaxplan: the native CPU kernels' library is not built (`python -m jaxplan.kernels.native`)")
+    lead = frame.shape[:-1]
+    outs = (jax.ShapeDtypeStruct(lead + (height, width, 3), jnp.uint8),
+            jax.ShapeDtypeStruct(lead + (height, width), jnp.float32))
+    call = jax.ffi.ffi_call(MAZE3D_RENDER_TARGET, outs, vmap_method="broadcast_all")
+    return call(walls, frame, camera, palette=np.asarray(palette, np.float32).reshape(-1),
+                shading=np.asarray(shading, np.float32))
