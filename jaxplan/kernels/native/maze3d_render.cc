@@ -32,6 +32,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <vector>
 
 #include <immintrin.h>
@@ -47,6 +48,7 @@ typedef uint32_t vu __attribute__((vector_size(4 * kLanes)));
 constexpr int64_t kFrameFields = 11;
 constexpr int64_t kShadingFields = 25;
 constexpr int64_t kFramesPerTask = 4;
+constexpr int64_t kMaxBlocks = 256;  // column vectors of a row: images up to 256 kLanes wide
 
 // envs/maze3d_render.py's SHADING, in its order.
 struct Shading {
@@ -143,38 +145,34 @@ inline vu Hash(vu h) {
   return h ^ (h >> 13);
 }
 
-// Colours c in [0, 1] to bytes: 255 c clipped to [0, 255], rounded half to even (the
-// conversion's default rounding, as jnp.round).
-inline vi Bytes(vf c) {
-  const vf x = Min(Max(c * 255.0f, Splat(0.0f)), Splat(255.0f));
-#if defined(__AVX512F__)
-  return (vi)_mm512_cvtps_epi32((__m512)x);
-#elif defined(__AVX__)
-  return (vi)_mm256_cvtps_epi32((__m256)x);
-#else
-  vi out;
-  for (int l = 0; l < kLanes; ++l) out[l] = static_cast<int32_t>(std::nearbyint(x[l]));
-  return out;
-#endif
-}
-
-// Interleave n <= kLanes pixels' bytes (r, g, b) into out[3 u + c].
-inline void StoreRGB(vi r, vi g, vi b, int64_t n, uint8_t* out) {
+// n <= kLanes pixels' colours (r, g, b) in [0, 1] to bytes, interleaved into out[3 u + c]:
+// 255 c rounded half to even (the conversion's default rounding, as jnp.round) and clipped
+// to [0, 255] (the same as clipping first: both ends are integers). With ``spill`` the
+// bytes after them, up to a whole vector, may be overwritten (the caller writes them
+// later): one plain store instead of a masked one.
+inline void StoreRGB(vf r, vf g, vf b, int64_t n, bool spill, uint8_t* out) {
 #if defined(__AVX512VBMI__) && defined(__AVX512BW__)
-  // the three channels' 16 bytes side by side in one register, then one byte permutation
-  const __m512i rgb = _mm512_inserti32x4(
-      _mm512_inserti32x4(_mm512_castsi128_si512(_mm512_cvtepi32_epi8((__m512i)r)), _mm512_cvtepi32_epi8((__m512i)g), 1),
-      _mm512_cvtepi32_epi8((__m512i)b), 2);
-  alignas(64) static const uint8_t kOrder[64] = {
-      0, 16, 32, 1, 17, 33, 2, 18, 34, 3, 19, 35, 4, 20, 36, 5, 21, 37, 6, 22, 38, 7, 23, 39,
-      8, 24, 40, 9, 25, 41, 10, 26, 42, 11, 27, 43, 12, 28, 44, 13, 29, 45, 14, 30, 46, 15, 31, 47};
-  _mm512_mask_storeu_epi8(out, (__mmask64)((1ull << (3 * n)) - 1),
-                          _mm512_permutexvar_epi8(_mm512_load_si512(kOrder), rgb));
+  // round, then saturate to u16 and to u8 with two packs: 128-bit lane i of the result
+  // holds r, g, b of pixels 4i .. 4i+3 (four bytes each, then four zeros); one byte
+  // permutation interleaves them
+  const __m512i ri = _mm512_cvtps_epi32((__m512)(r * 255.0f)), gi = _mm512_cvtps_epi32((__m512)(g * 255.0f));
+  const __m512i bi = _mm512_cvtps_epi32((__m512)(b * 255.0f));
+  const __m512i packed = _mm512_packus_epi16(_mm512_packus_epi32(ri, gi), _mm512_packus_epi32(bi, _mm512_setzero_si512()));
+  alignas(64) static const uint8_t kOrder[64] = {  // out[3 u + c] = packed[16 (u / 4) + 4 c + u % 4]
+      0,  4,  8,  1,  5,  9,  2,  6,  10, 3,  7,  11, 16, 20, 24, 17, 21, 25, 18, 22, 26, 19, 23, 27,
+      32, 36, 40, 33, 37, 41, 34, 38, 42, 35, 39, 43, 48, 52, 56, 49, 53, 57, 50, 54, 58, 51, 55, 59};
+  const __m512i bytes = _mm512_permutexvar_epi8(_mm512_load_si512(kOrder), packed);
+  if (spill) {
+    _mm512_storeu_si512(out, bytes);
+  } else {
+    _mm512_mask_storeu_epi8(out, (__mmask64)((1ull << (3 * n)) - 1), bytes);
+  }
 #else
-  for (int64_t u = 0; u < n; ++u) {
-    out[3 * u + 0] = static_cast<uint8_t>(r[u]);
-    out[3 * u + 1] = static_cast<uint8_t>(g[u]);
-    out[3 * u + 2] = static_cast<uint8_t>(b[u]);
+  (void)spill;
+  const vf* channels[3] = {&r, &g, &b};
+  for (int c = 0; c < 3; ++c) {
+    const vf x = Min(Max(*channels[c] * 255.0f, Splat(0.0f)), Splat(255.0f));
+    for (int64_t u = 0; u < n; ++u) out[3 * u + c] = static_cast<uint8_t>(std::nearbyint(x[u]));
   }
 #endif
 }
@@ -207,10 +205,10 @@ inline int32_t IntervalIndex(float x, int32_t rooms, float period, float room) {
 // quantities padded to whole vectors (the padding zero), the per-row ones.
 struct Lines {
   Lines(int64_t n, int64_t W, int64_t H)
-      : Wp((W + kLanes - 1) / kLanes * kLanes), Hp((H + kLanes - 1) / kLanes * kLanes), wall_map(n * n),
+      : n(n), W(W), H(H), Wp((W + kLanes - 1) / kLanes * kLanes), Hp((H + kLanes - 1) / kLanes * kLanes), wall_map(n * n),
         xc(Wp, 0.0f), t_wall(Wp), dx(Wp), dy(Wp), wall_r(Wp), wall_g(Wp), wall_b(Wp), col_near(Wp), col_far(Wp),
         box_side(Wp), fog_near(Wp), yc(Hp, -1.0f), t_plane(Hp), fog_plane(Hp), bzn(Hp), bzf(Hp), fog_bzn(Hp) {}
-  int64_t Wp, Hp;
+  int64_t n, W, H, Wp, Hp;
   std::vector<int32_t> wall_map;
   std::vector<float> xc, t_wall, dx, dy, wall_r, wall_g, wall_b, col_near, col_far, box_side, fog_near;
   std::vector<float> yc, t_plane, fog_plane, bzn, bzf, fog_bzn;
@@ -327,6 +325,17 @@ void Pixels(const Problem& p, float px, float py, float cam_h, float wall_h, con
   const vf stripe_from = Splat(s.stripe_from), stripe_to = Splat(s.stripe_to), stripe_light = Splat(s.stripe_light);
   const vf base_h = Splat(s.baseboard_height), base_light = Splat(s.baseboard_light), box_top = Splat(s.box_top_light);
   const vf one = Splat(1.0f);
+  // x / tile is x * (1 / tile), exactly, when the tile is a power of two (a multiply
+  // instead of a divide per pixel and axis); else the division itself.
+  int exponent;
+  const bool power_of_two = std::frexp(s.floor_tile, &exponent) == 0.5f;
+  const vf per_tile = Splat(1.0f / s.floor_tile), tile = Splat(s.floor_tile);
+  // the blocks of columns whose rays pass through the box's x-y square
+  bool box_columns[kMaxBlocks];
+  for (int64_t u0 = 0, j = 0; u0 < W; u0 += kLanes, ++j) {
+    const vi through = Load(&l.col_near[u0]) <= Load(&l.col_far[u0]);
+    box_columns[j] = !All(~through);
+  }
   for (int64_t v = 0; v < H; ++v) {
     const float yv = l.yc[v];
     const bool down = yv < 0;
@@ -335,33 +344,47 @@ void Pixels(const Problem& p, float px, float py, float cam_h, float wall_h, con
     const float* plane_rgb = down ? s.floor_rgb : s.ceiling_rgb;
     const vf pr = Splat(plane_rgb[0] * l.fog_plane[v]), pg = Splat(plane_rgb[1] * l.fog_plane[v]);
     const vf pb = Splat(plane_rgb[2] * l.fog_plane[v]);
-    for (int64_t u0 = 0; u0 < W; u0 += kLanes) {
-      const vf t_wall = Load(&l.t_wall[u0]), col_near = Load(&l.col_near[u0]);
+    const bool box_row = l.bzn[v] <= l.bzf[v];  // the row's rays pass the box's heights
+    for (int64_t u0 = 0, j = 0; u0 < W; u0 += kLanes, ++j) {
+      const vf t_wall = Load(&l.t_wall[u0]);
       const vf height = cam_h + t_wall * y;
       const vi sees_wall = (height >= 0.0f) & (height <= wall_h);
       vf d = Select(sees_wall, t_wall, t_plane);
-      const vf t_enter = Max(col_near, bzn), t_exit = Min(Load(&l.col_far[u0]), bzf);
-      const vi sees_box = (t_enter <= t_exit) & (t_enter > 0.0f) & (t_enter < d);
-      d = Select(sees_box, t_enter, d);
+      vi sees_box = vi{};
+      vf col_near = vf{};
+      if (box_row && box_columns[j]) {
+        col_near = Load(&l.col_near[u0]);
+        const vf t_enter = Max(col_near, bzn), t_exit = Min(Load(&l.col_far[u0]), bzf);
+        sees_box = (t_enter <= t_exit) & (t_enter > 0.0f) & (t_enter < d);
+        d = Select(sees_box, t_enter, d);
+      }
       vf band = Select((height >= stripe_from) & (height <= stripe_to), stripe_light, one);
       band = Select(height < base_h, base_light, band);
       vf shade = one;  // a ceiling pixel's: x * 1 is x
       if (down) {
         const vf fx = px + t_plane * Load(&l.dx[u0]), fy = py + t_plane * Load(&l.dy[u0]);
-        shade = s.checker_base + s.checker_step * Parity(Floor(fx / s.floor_tile) + Floor(fy / s.floor_tile));
+        const vf qx = power_of_two ? fx * per_tile : fx / tile, qy = power_of_two ? fy * per_tile : fy / tile;
+        shade = s.checker_base + s.checker_step * Parity(Floor(qx) + Floor(qy));
       }
-      const vf box = Select(bzn > col_near, box_top, Load(&l.box_side[u0]));
-      const vf box_light = box * Min(Load(&l.fog_near[u0]), fog_bzn);
-      const vf r = Select(sees_box, s.box_rgb[0] * box_light, Select(sees_wall, band * Load(&l.wall_r[u0]), pr * shade));
-      const vf g = Select(sees_box, s.box_rgb[1] * box_light, Select(sees_wall, band * Load(&l.wall_g[u0]), pg * shade));
-      const vf b = Select(sees_box, s.box_rgb[2] * box_light, Select(sees_wall, band * Load(&l.wall_b[u0]), pb * shade));
+      vf r = Select(sees_wall, band * Load(&l.wall_r[u0]), pr * shade);
+      vf g = Select(sees_wall, band * Load(&l.wall_g[u0]), pg * shade);
+      vf b = Select(sees_wall, band * Load(&l.wall_b[u0]), pb * shade);
+      if (!All(~sees_box)) {
+        const vf box = Select(bzn > col_near, box_top, Load(&l.box_side[u0]));
+        const vf box_light = box * Min(Load(&l.fog_near[u0]), fog_bzn);
+        r = Select(sees_box, s.box_rgb[0] * box_light, r);
+        g = Select(sees_box, s.box_rgb[1] * box_light, g);
+        b = Select(sees_box, s.box_rgb[2] * box_light, b);
+      }
       const int64_t m = std::min<int64_t>(kLanes, W - u0);
       if (m == kLanes) {
         Store(depth + v * W + u0, d);
       } else {
         std::memcpy(depth + v * W + u0, &d, m * sizeof(float));
       }
-      StoreRGB(Bytes(r), Bytes(g), Bytes(b), m, rgb + (v * W + u0) * 3);
+      // the pixels after these are written later in this frame, unless these are its last
+      const int64_t at = (v * W + u0) * 3;
+      StoreRGB(r, g, b, m, at + 64 <= H * W * 3, rgb + at);
     }
   }
 }
@@ -380,7 +403,7 @@ ffi::Error Render(ffi::ThreadPool pool, ffi::Buffer<ffi::PRED> walls, ffi::Buffe
   p.B = frame.element_count() / kFrameFields;
   if (walls.element_count() != p.B * p.n * p.n || camera.element_count() != p.B * (p.W + p.H) ||
       depth->element_count() != p.B * p.H * p.W || rgb->element_count() != 3 * p.B * p.H * p.W ||
-      palette.size() % 3 != 0 || palette.size() == 0 ||
+      p.W > kMaxBlocks * kLanes || palette.size() % 3 != 0 || palette.size() == 0 ||
       static_cast<int64_t>(shading.size()) != kShadingFields)
     return ffi::Error::InvalidArgument("maze3d_render: inconsistent batch, image size, palette or shading");
   p.walls = walls.typed_data();
@@ -393,8 +416,10 @@ ffi::Error Render(ffi::ThreadPool pool, ffi::Buffer<ffi::PRED> walls, ffi::Buffe
   p.depth = depth->typed_data();
   const int64_t tasks = (p.B + kFramesPerTask - 1) / kFramesPerTask;
   ForEachBlock(pool, tasks, [p](int64_t j) {
-    Lines lines(p.n, p.W, p.H);
-    for (int64_t f = j * kFramesPerTask; f < std::min(p.B, (j + 1) * kFramesPerTask); ++f) RenderFrame(p, f, lines);
+    // each thread's scratch, kept from call to call while the sizes stay the same
+    thread_local std::unique_ptr<Lines> lines;
+    if (!lines || lines->n != p.n || lines->W != p.W || lines->H != p.H) lines = std::make_unique<Lines>(p.n, p.W, p.H);
+    for (int64_t f = j * kFramesPerTask; f < std::min(p.B, (j + 1) * kFramesPerTask); ++f) RenderFrame(p, f, *lines);
   });
   return ffi::Error::Success();
 }
