@@ -167,6 +167,25 @@ inline void StoreRGB(vf r, vf g, vf b, int64_t n, bool spill, uint8_t* out) {
   } else {
     _mm512_mask_storeu_epi8(out, (__mmask64)((1ull << (3 * n)) - 1), bytes);
   }
+#elif defined(__AVX2__)
+  // the same packs per 128-bit lane (pixels 4i .. 4i+3 in lane i), then a byte shuffle
+  // within each lane puts its 12 bytes first
+  const __m256i ri = _mm256_cvtps_epi32((__m256)(r * 255.0f)), gi = _mm256_cvtps_epi32((__m256)(g * 255.0f));
+  const __m256i bi = _mm256_cvtps_epi32((__m256)(b * 255.0f));
+  const __m256i packed = _mm256_packus_epi16(_mm256_packus_epi32(ri, gi), _mm256_packus_epi32(bi, _mm256_setzero_si256()));
+  const __m256i order = _mm256_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1,
+                                         0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1);
+  const __m256i bytes = _mm256_shuffle_epi8(packed, order);
+  alignas(32) uint8_t lanes[32];
+  _mm256_store_si256(reinterpret_cast<__m256i*>(lanes), bytes);
+  if (n == kLanes && spill) {
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(out), _mm256_castsi256_si128(bytes));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(out + 12), _mm256_extracti128_si256(bytes, 1));
+  } else {
+    const int64_t first = std::min<int64_t>(n, 4);
+    std::memcpy(out, lanes, 3 * first);
+    if (n > 4) std::memcpy(out + 12, lanes + 16, 3 * (n - 4));
+  }
 #else
   (void)spill;
   const vf* channels[3] = {&r, &g, &b};
