@@ -45,8 +45,8 @@ On CPU ``render_rgbd`` runs the same image as a native XLA FFI call
 (``jaxplan/kernels/native/maze3d_render.cc``: each column's walk once, then the pixels row
 by row from per-column and per-row quantities, the same float32 operations), since XLA:CPU
 spends tens of cycles a pixel on ``render_xla``'s fused selects. The two agree pixel for
-pixel but where XLA's fused multiply-adds round a pixel's colour to the next byte or move a
-pixel across a classification boundary (tested). ``JAXPLAN_NATIVE=0`` turns the native form
+pixel but where the rounding of a fused multiply-add or of exp takes a colour to the next
+byte (tested: the same depths, colours within one byte). ``JAXPLAN_NATIVE=0`` turns the native form
 off (read when a function is traced), as for the kernels.
 """
 

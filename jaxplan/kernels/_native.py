@@ -31,7 +31,7 @@ for bit).
 The 3D mazes' RGB-D frames (``envs.maze3d_render``) XLA:CPU renders as fused selects over
 every pixel; ``native/maze3d_render.cc`` walks each pixel column's ray once and fills the
 frame row by row from per-column and per-row quantities (the same float32 operations, so
-the same pixels as the XLA form up to the rounding of its fused multiply-adds).
+the same pixels as the XLA form up to the rounding of fused multiply-adds and of exp).
 ``envs.maze3d_render.render_rgbd`` uses it on CPU.
 
 Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
