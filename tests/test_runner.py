@@ -141,6 +141,33 @@ def test_idle_watchdog_waits_through_busy_stretches_and_fires_once_idle():
     assert len(fired) == 1
 
 
+def test_idle_watchdog_does_not_take_a_stopped_process_for_a_deadlocked_one():
+    """Ctrl-Z / SIGSTOP stops the watchdog's thread with the rest: after SIGCONT the
+    stopped seconds are not idleness (before, the resumed run exited as deadlocked)."""
+    import signal
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", (
+        "import os, sys, time\n"
+        "from jaxplan.runner.watchdog import IdleWatchdog\n"
+        "with IdleWatchdog(1.0, lambda *a: os._exit(3), poll_s=0.1):\n"
+        "    print('ready', flush=True)\n"
+        "    t_end = time.monotonic() + 4.0\n"
+        "    while time.monotonic() < t_end:\n"
+        "        sum(i * i for i in range(1000))\n"
+    )], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+        child.send_signal(signal.SIGSTOP)
+        time.sleep(2.5)  # longer than the idle limit
+        child.send_signal(signal.SIGCONT)
+        assert child.wait(timeout=60) == 0
+    finally:
+        child.kill()
+
+
 @pytest.mark.parametrize("value", ["soon", "-1", "nan"])
 def test_a_bad_idle_limit_is_one_line_and_writes_nothing(suite_file, tmp_path, value, monkeypatch, capsys):
     monkeypatch.setenv("JAXPLAN_IDLE_LIMIT", value)

@@ -29,6 +29,10 @@ DEFAULT_IDLE_LIMIT_S = 600.0
 EXIT_IDLE = 3
 # A poll interval counts as busy when the process used at least this share of one core.
 BUSY_CPU_SHARE = 0.02
+# A poll that comes this many poll periods late means the watchdog's own thread did not
+# run: the whole process was stopped (Ctrl-Z, SIGSTOP) or the machine suspended. A
+# deadlocked process still polls on time, so such a gap is not idleness; it counts as busy.
+STOPPED_POLLS = 3.0
 
 
 def idle_limit() -> float:
@@ -80,7 +84,8 @@ class IdleWatchdog:
         wall = busy_at = time.monotonic()
         while not self._stop.wait(self.poll_s):
             cpu_now, wall_now = time.process_time(), time.monotonic()
-            if cpu_now - cpu >= BUSY_CPU_SHARE * (wall_now - wall):
+            stopped = wall_now - wall > STOPPED_POLLS * self.poll_s
+            if stopped or cpu_now - cpu >= BUSY_CPU_SHARE * (wall_now - wall):
                 busy_at, idle_cpu = wall_now, cpu_now
             cpu, wall = cpu_now, wall_now
             if wall_now - busy_at >= self.limit_s:
