@@ -299,16 +299,18 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             rows.append(f"| {s} | " + " | ".join("-" if c is None else c for c in cells) + " |")
         return rows
 
+    def second_grid(metric: str, caption: list[str], text: Any) -> list[str]:
+        """Another environments x batch sizes grid, of ``text(record)`` where the records have
+        ``metric``, under its caption; nothing where none has it."""
+        if not any(metric in r["metrics"] for r in records):
+            return []
+        return ["", *caption, ""] + grid(lambda r: text(r) if metric in r["metrics"] else None)
+
     lines += grid(lambda r: f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
-    if any("steps_per_second_obs_dropped" in r["metrics"] for r in records):
-        lines += [
-            "",
-            "The same steps with the observation dropped (XLA deletes its construction; how gymnax",
-            "and Jumanji time their steps), same run; the first table is the one to plan by.",
-            "",
-        ]
-        lines += grid(lambda r: _si(r["metrics"]["steps_per_second_obs_dropped"])
-                      if "steps_per_second_obs_dropped" in r["metrics"] else None)
+    lines += second_grid("steps_per_second_obs_dropped", [
+        "The same steps with the observation dropped (XLA deletes its construction; how gymnax",
+        "and Jumanji time their steps), same run; the first table is the one to plan by.",
+    ], lambda r: _si(r["metrics"]["steps_per_second_obs_dropped"]))
     def against(reference: str, ratio: str, digits: int, caption: list[str], header: str) -> list[str]:
         """The settings measured beside a reference implementation: its figure (the same for
         every batch of a setting) and our batch's ratio to it, per batch size."""
@@ -323,17 +325,11 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
             rows.append(f"| {s} | {first['metrics'][reference]:.0f} | " + " | ".join(ratios) + " |")
         return rows
 
-    if any("steps_per_second_xla_renderer" in r["metrics"] for r in records):
-        lines += [
-            "",
-            "The same steps with the 3D mazes' XLA renderer (`envs.maze3d_render.render_xla`,",
-            "traced with `JAXPLAN_NATIVE=0`) in place of the native CPU one, same run; in brackets",
-            "the native renderer's speed-up over it.",
-            "",
-        ]
-        lines += grid(lambda r: f"{_si(r['metrics']['steps_per_second_xla_renderer'])} "
-                                f"({r['metrics']['ratio_to_xla_renderer']:.1f}x)"
-                      if "steps_per_second_xla_renderer" in r["metrics"] else None)
+    lines += second_grid("steps_per_second_xla_renderer", [
+        "The same steps with the 3D mazes' XLA renderer (`envs.maze3d_render.render_xla`,",
+        "traced with `JAXPLAN_NATIVE=0`) in place of the native CPU one, same run; in brackets",
+        "the native renderer's speed-up over it.",
+    ], lambda r: f"{_si(r['metrics']['steps_per_second_xla_renderer'])} ({r['metrics']['ratio_to_xla_renderer']:.1f}x)")
     lines += against("gymnasium_steps_per_second", "ratio_to_gymnasium", 2, [
         "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
         "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",
