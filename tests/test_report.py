@@ -146,7 +146,8 @@ def test_seed_ranges():
 @pytest.mark.parametrize("folder", ["soap-corridor", "calvin-2d"])
 def test_curves_csv_is_every_curve_point_in_long_format(folder):
     """curves.csv holds one row per (configuration, seed, step, metric) of the curves in
-    results.json: agents per seed, planners' older results as their mean over seeds."""
+    results.json: agents per seed, planners per seed where the run kept per-seed curves and
+    older results as their mean over seeds."""
     import csv
     import io
     import math
@@ -162,7 +163,13 @@ def test_curves_csv_is_every_curve_point_in_long_format(folder):
             a, s, v = label.split("/")
             first = next(r for r in rows if (r["algorithm"], r["setting"], r["variant"]) == (a, s, v))
             assert float(first["value"]) == pytest.approx(next(x for x in extra["curve_return"][0] if x is not None))
-        else:  # planners: means over seeds per epoch
+        elif "curve_per_seed" in extra:  # planners: (seeds, epochs)
+            expected += sum(x is not None and math.isfinite(x) for m in ("val_loss", "success")
+                            for row in extra["curve_per_seed"].get(m) or () for x in row)
+            a, s, v = label.split("/")
+            seeds = {r["seed"] for r in rows if (r["algorithm"], r["setting"], r["variant"]) == (a, s, v)}
+            assert "mean" not in seeds and len(seeds) == len(extra["curve_per_seed"]["val_loss"])
+        else:  # planners' older results: means over seeds per epoch
             expected += sum(x is not None and math.isfinite(x) for m in ("val_loss", "success")
                             for x in extra["curve"].get(m) or ())
     assert len(rows) == expected > 0
