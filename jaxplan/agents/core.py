@@ -33,6 +33,7 @@ from envs.normalize import NormalizeObservation, NormalizeReward, NormalizeState
 from envs.wrappers import AutoReset, EpisodeStatistics, tree_select
 from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.networks import ActionSpec, Params, observation_input
+from jaxplan.runner import progress
 
 PyTree = Any
 
@@ -375,11 +376,12 @@ def train(key: jax.Array, config: TrainConfig, algorithm: Algorithm) -> dict[str
         following = jnp.concatenate([values[1:], last_value[None]], axis=0)
         next_values = jnp.where(expand_like(traj.done, values), bootstrap, following)
         batch = algorithm.prepare(traj, next_values, config)
-        progress = progress_remaining(update_index, config)
-        lr = config.learning_rate * (progress if config.anneal_lr else 1.0)
-        clip = config.clip_range * (progress if config.anneal_clip else 1.0)
+        remaining = progress_remaining(update_index, config)
+        lr = config.learning_rate * (remaining if config.anneal_lr else 1.0)
+        clip = config.clip_range * (remaining if config.anneal_clip else 1.0)
         params, opt_state, info = optimise(params, carry.opt_state, batch, k_opt, lr, clip)
         out = {"curve_return": episodes.mean(), **info}
+        progress.update(update_index, n_updates, config.rollout_size, out["curve_return"], "training return")
         return UpdateCarry(params, opt_state, env_state, obs, memory, first, episodes, key), out
 
     start = UpdateCarry(params, opt_state, env_state, obs, memory0, jnp.ones((N,), bool),

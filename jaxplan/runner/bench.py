@@ -60,7 +60,7 @@ class Context:
 
     def run_seeds(self, train: Callable[[Any], Any], seeds: Sequence[int], repeats: int = 1,
                   seed_batch: int | None = None) -> SeedRun:
-        return run_seeds(train, seeds, repeats, seed_batch)
+        return run_seeds(train, seeds, repeats, seed_batch, report=self.progress)
 
     def progress(self, message: str) -> None:
         self.log(f"    {message}")

@@ -12,6 +12,7 @@ preset's own 5 seeds for seeds 0-4: see ``map_seed_batches``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from typing import Any, Callable, Sequence
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxplan.runner import progress
 from jaxplan.runner.api import SeedRun
 
 
@@ -78,7 +80,8 @@ def map_seed_batches(fn: Callable[..., Any], seeded: Any, *shared: Any, width: i
 
 
 def run_seeds(
-    train: Callable[[jax.Array], Any], seeds: Sequence[int], repeats: int = 1, seed_batch: int | None = None
+    train: Callable[[jax.Array], Any], seeds: Sequence[int], repeats: int = 1, seed_batch: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> SeedRun:
     """``jit(vmap(train))`` over one key per seed; outputs stacked over seeds, as NumPy.
 
@@ -88,7 +91,9 @@ def run_seeds(
     run); the last batch is padded by repeating its last seed. With several devices the
     width is rounded up to a multiple of the device count and each batch is sharded over
     them. With ``repeats`` > 1 all batches run that many times and ``run_seconds`` is the
-    median (speed benchmarks); the outputs are those of the first run.
+    median (speed benchmarks); the outputs are those of the first run. With ``report``, a
+    training loop that reports progress (``jaxplan.runner.progress``) writes its lines
+    through it while it runs.
     """
     seeds = list(seeds)
     if not seeds:
@@ -117,11 +122,13 @@ def run_seeds(
         fn = jax.jit(batched)
     inputs = [put(k) for k in batches]
 
-    t0 = time.perf_counter()
-    compiled = fn.lower(inputs[0]).compile()
-    t1 = time.perf_counter()
-    outs = [jax.block_until_ready(compiled(k)) for k in inputs]
-    t2 = time.perf_counter()
+    reporting = progress.reporting(report, width) if report is not None else contextlib.nullcontext()
+    with reporting:
+        t0 = time.perf_counter()
+        compiled = fn.lower(inputs[0]).compile()
+        t1 = time.perf_counter()
+        outs = [jax.block_until_ready(compiled(k)) for k in inputs]
+        t2 = time.perf_counter()
     times = [t2 - t1]
     for _ in range(repeats - 1):
         t = time.perf_counter()
