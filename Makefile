@@ -16,11 +16,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install -q -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
-# The native CPU kernels as XLA FFI targets (jaxplan/kernels/_native.py: CALVIN's 2D reverse
-# pass, the plain 2D backup's forward loop), compiled against the installed jaxlib's headers
-# for this machine's CPU.
-NATIVE := jaxplan/kernels/native/libjaxplan_native.so
-$(NATIVE): $(wildcard jaxplan/kernels/native/*.cc jaxplan/kernels/native/*.h) $(STAMP)
+# The native CPU code as XLA FFI targets (jaxplan/kernels/_native.py: CALVIN's backups'
+# passes, the plain 2D backup, the 3D mazes' renderer; in a library of its own, the C-MuJoCo
+# step of the MuJoCo tasks' C backend), compiled against the installed jaxlib's (and
+# mujoco's) headers for this machine's CPU.
+NATIVE := jaxplan/kernels/native/libjaxplan_native.so jaxplan/kernels/native/libjaxplan_mujoco.so
+$(NATIVE) &: $(wildcard jaxplan/kernels/native/*.cc jaxplan/kernels/native/*.h) $(STAMP)
 	$(BIN)/python -m jaxplan.kernels.native
 
 install: $(STAMP) $(NATIVE)

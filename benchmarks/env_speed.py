@@ -22,7 +22,9 @@ them, in the same configuration, Gymnasium's own C-MuJoCo version of the task
 of random actions, resetting at episode ends, for ``gym_steps`` steps:
 ``gymnasium_steps_per_second`` and ``ratio_to_gymnasium`` (ours / Gymnasium). Only our
 environment runs in the jitted program; Gymnasium's loop is timed after it on the same
-machine.
+machine. With the native C-MuJoCo step built, the ``c-`` settings' rollout is also timed
+traced with the Python-callback step (``JAXPLAN_NATIVE=0``), its baseline in the same
+process: ``steps_per_second_callback`` and ``ratio_to_callback`` (FFI step / callback).
 
 The 3D maze settings (``maze3d-<rooms>``: ``Maze3D-v0``, one RGB-D frame a step) are
 measured beside MiniWorld's own maze in the same way, when MiniWorld is installed
@@ -249,6 +251,13 @@ def run_configuration(cfg: Configuration, ctx: RunContext) -> ConfigurationResul
         for m in metrics:
             m.update(gymnasium_steps_per_second=gym_sps, ratio_to_gymnasium=sps / gym_sps)
     extras = {}
+    if kwargs.get("backend") == "c" and _native.mujoco_enabled():
+        # the baseline in the same process: the same rollout traced with the Python-callback step
+        with _native.turned_off():
+            callback = ctx.run_seeds(make_rollout(env, params, batch, steps), cfg.seeds, repeats=repeats)
+        for m in metrics:
+            m.update(steps_per_second_callback=batch * steps * n_seeds / callback.run_seconds,
+                     ratio_to_callback=callback.run_seconds / run.run_seconds)
     if name == "Maze3D-v0" and _native.enabled():
         # the baseline in the same process: the same rollout traced with the XLA renderer
         with _native.turned_off():
@@ -330,6 +339,11 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         "traced with `JAXPLAN_NATIVE=0`) in place of the native CPU one, same run; in brackets",
         "the native renderer's speed-up over it.",
     ], lambda r: f"{_si(r['metrics']['steps_per_second_xla_renderer'])} ({r['metrics']['ratio_to_xla_renderer']:.1f}x)")
+    lines += second_grid("steps_per_second_callback", [
+        "The same steps of the C backend through its Python callback (`envs/mjx/c_physics.py`,",
+        "traced with `JAXPLAN_NATIVE=0`) in place of the FFI step, same run; in brackets the FFI",
+        "step's speed-up over it.",
+    ], lambda r: f"{_si(r['metrics']['steps_per_second_callback'])} ({r['metrics']['ratio_to_callback']:.1f}x)")
     lines += against("gymnasium_steps_per_second", "ratio_to_gymnasium", 2, [
         "Against Gymnasium's C MuJoCo, same task, same machine, same run: our steps/s of the",
         "whole batch (mjx-: MJX physics, c-: C MuJoCo from the program) / Gymnasium steps/s",

@@ -148,3 +148,20 @@ def test_a_bad_count_fails_before_any_configuration_runs(tmp_path) -> None:
     assert r.returncode == 2, r.stderr[-2000:]
     assert "repeats must be >= 1, got 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())
+
+
+def test_table_gives_the_c_backends_callback_baseline_where_timed() -> None:
+    from benchmarks import env_speed
+
+    class Suite:
+        description = "d"
+
+    records = [
+        {"setting": "c-reacher", "variant": f"batch-{b}", "compile_seconds": 1.0,
+         "metrics": {"steps_per_second": 9000.0 * b, "steps_per_second_callback": 1000.0 * b, "ratio_to_callback": 9.0,
+                     "gymnasium_steps_per_second": 5000.0, "ratio_to_gymnasium": 1.8 * b}}
+        for b in (1, 16)
+    ]
+    table = env_speed.format_table(records, Suite(), "c-mujoco")
+    assert "| c-reacher | 1k (9.0x) | 16k (9.0x) |" in table and "Python callback" in table
+    assert "| c-reacher | 5000 | 1.80 | 28.80 |" in table

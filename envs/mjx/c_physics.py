@@ -18,8 +18,13 @@ and action give the same result. The state is kept as the bits of its float64 va
 ``jax_enable_x64``, so a trajectory is Gymnasium's to the last bit. The fields the tasks
 read (``CData``) come out as float32, as MJX's do.
 
-The batch is split over a pool of threads, one ``MjData`` each (the bindings release the
-GIL inside ``mj_step``), in chunks of at least ``ENVS_PER_THREAD`` environments. The C model is the MJCF's own, solver included (Humanoid keeps
+On CPU the calls run as an XLA FFI target (``jaxplan/kernels/native/mujoco_step.cc``: the
+same C calls, without a Python callback's fixed cost and per-environment Python work);
+without its library, with ``JAXPLAN_NATIVE=0`` or on another platform, as a
+``pure_callback`` through the Python bindings. Either way the batch is split over threads,
+one scratch ``MjData`` each, in chunks of at least ``ENVS_PER_THREAD`` environments (the
+bindings release the GIL inside ``mj_step``). Both forms give the same bits
+(tests/test_c_physics.py). The C model is the MJCF's own, solver included (Humanoid keeps
 PGS, which MJX lacks).
 """
 
@@ -35,6 +40,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
+
+from jaxplan.kernels import _native
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -192,18 +199,37 @@ class CPhysics:
         empty = {name: jnp.zeros(state.shape[:-1] + self.shapes[name], jnp.float32) for name in FIELDS}
         return CData(state=state, **{name: values.get(name, empty[name]) for name in FIELDS})
 
+    def _field_ids(self) -> tuple[tuple[int, ...], tuple[tuple[int, ...], ...]]:
+        return tuple(FIELDS.index(n) for n in self.returned), tuple(self.shapes[n] for n in self.returned)
+
+    def _native_or_callback(self, native, callback, *args):
+        """``native(*args)`` where the FFI step is built and the program runs on CPU, else
+        ``callback(*args)``; either returns the ``CData`` outputs as a list."""
+        if not _native.mujoco_enabled():
+            return callback(*args)
+        _LIVE_MODELS[id(self.model)] = self.model  # the compiled program holds its address
+        return jax.lax.platform_dependent(*args, cpu=native, default=callback)
+
     def init(self, qpos: jax.Array, qvel: jax.Array) -> CData:
         """Gymnasium's reset: ``mj_resetData``, ``qpos, qvel = ...``, ``mj_forward``."""
-        out = jax.pure_callback(
-            self._host_init, self._result_shapes(), jnp.asarray(qpos, jnp.float32),
-            jnp.asarray(qvel, jnp.float32), vmap_method="broadcast_all",
-        )
+        ids, shapes = self._field_ids()
+        native = lambda q, v: list(_native.mujoco_init(self.model._address, q, v, self.nstate, ids, shapes))
+        callback = lambda q, v: list(jax.pure_callback(self._host_init, self._result_shapes(), q, v,
+                                                       vmap_method="broadcast_all"))
+        out = self._native_or_callback(native, callback, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
         return self._cdata(out)
 
     def step(self, data: CData, action: jax.Array, frame_skip: int) -> CData:
         """``frame_skip`` C steps with ``ctrl = action`` from ``data.state`` (module docstring)."""
-        out = jax.pure_callback(
-            lambda bits, a: self._host_step(frame_skip, bits, a), self._result_shapes(), data.state,
-            jnp.asarray(action, jnp.float32), vmap_method="broadcast_all",
-        )
+        ids, shapes = self._field_ids()
+        native = lambda bits, a: list(_native.mujoco_step(self.model._address, bits, a, frame_skip,
+                                                          self.post_constraint, ids, shapes))
+        callback = lambda bits, a: list(jax.pure_callback(lambda b, x: self._host_step(frame_skip, b, x),
+                                                          self._result_shapes(), bits, a, vmap_method="broadcast_all"))
+        out = self._native_or_callback(native, callback, data.state, jnp.asarray(action, jnp.float32))
         return self._cdata(out)
+
+
+# Models whose address a traced program holds (the FFI step's ``model`` attribute): kept
+# for the life of the process, as a compiled program may outlive the environment object.
+_LIVE_MODELS: dict[int, mujoco.MjModel] = {}

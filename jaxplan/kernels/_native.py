@@ -34,9 +34,16 @@ frame row by row from per-column and per-row quantities (the same float32 operat
 the same pixels as the XLA form up to the rounding of fused multiply-adds and of exp).
 ``envs.maze3d_render.render_rgbd`` uses it on CPU.
 
+The C backend of the MuJoCo tasks (``envs/mjx/c_physics.py``) steps a batch of
+environments with C MuJoCo; ``native/mujoco_step.cc`` makes the same calls (Gymnasium's)
+as an FFI target instead of a Python callback per step. It links MuJoCo's own library (the
+``mujoco`` package's), so it is a library of its own, ``native/libjaxplan_mujoco.so``: the
+kernels above do not depend on it.
+
 Build: ``python -m jaxplan.kernels.native`` (``make install`` runs it) compiles
 ``native/*.cc`` against the FFI headers that jaxlib ships into
-``native/libjaxplan_native.so``. ``JAXPLAN_NATIVE=0`` in the environment turns the native
+``native/libjaxplan_native.so`` (and ``native/mujoco_step.cc`` against the ``mujoco``
+package's headers and library into ``native/libjaxplan_mujoco.so``). ``JAXPLAN_NATIVE=0`` in the environment turns the native
 path off (read when a function is traced), e.g. to compare the two forms.
 """
 
@@ -65,6 +72,9 @@ TARGET_3D = "jaxplan_calvin_reverse_3d"
 FORWARD_3D_TARGET = "jaxplan_calvin_forward_3d"
 MOVES_TARGET = "jaxplan_moves_forward_2d"
 MAZE3D_RENDER_TARGET = "jaxplan_maze3d_render"
+MUJOCO_SOURCES = (HERE / "mujoco_step.cc",)
+MUJOCO_LIBRARY = HERE / "libjaxplan_mujoco.so"
+MUJOCO_STEP_TARGET, MUJOCO_INIT_TARGET = "jaxplan_mujoco_step", "jaxplan_mujoco_init"
 
 
 def compile_command() -> list[str]:
@@ -75,14 +85,39 @@ def compile_command() -> list[str]:
     ]
 
 
-def build() -> Path:
-    """Compile the library (atomically: a failed build leaves no half-written file)."""
-    cmd = compile_command()
-    tmp = LIBRARY.with_suffix(".so.tmp")
+def mujoco_library() -> Path:
+    """The ``mujoco`` package's shared library (its headers are in ``include/`` beside it)."""
+    import mujoco
+
+    found = sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*"))
+    if not found:
+        raise OSError(f"no libmujoco.so in {Path(mujoco.__file__).parent}")
+    return found[0]
+
+
+def mujoco_compile_command() -> list[str]:
+    """The g++ command that builds ``MUJOCO_LIBRARY``, linked to ``mujoco_library()`` by its
+    path (rpath), the library the ``mujoco`` module loads: one MuJoCo in the process."""
+    lib = mujoco_library()
+    return [
+        os.environ.get("CXX", "g++"), "-O2", "-march=native", "-std=c++17", "-shared", "-fPIC",
+        "-isystem", jax.ffi.include_dir(), "-isystem", str(lib.parent / "include"), "-I", str(HERE),
+        *map(str, MUJOCO_SOURCES), f"-L{lib.parent}", f"-l:{lib.name}", f"-Wl,-rpath,{lib.parent}",
+        "-o", str(MUJOCO_LIBRARY),
+    ]
+
+
+def _build_one(cmd: list[str], library: Path) -> Path:
+    tmp = library.with_suffix(".so.tmp")
     cmd[-1] = str(tmp)
     subprocess.run(cmd, check=True)
-    os.replace(tmp, LIBRARY)
-    return LIBRARY
+    os.replace(tmp, library)
+    return library
+
+
+def build() -> list[Path]:
+    """Compile the libraries (atomically: a failed build leaves no half-written file)."""
+    return [_build_one(compile_command(), LIBRARY), _build_one(mujoco_compile_command(), MUJOCO_LIBRARY)]
 
 
 @lru_cache(maxsize=None)
@@ -104,6 +139,30 @@ def _load() -> bool:
     jax.ffi.register_ffi_target(MOVES_TARGET, jax.ffi.pycapsule(lib.JaxplanMovesForward2D), platform="cpu")
     jax.ffi.register_ffi_target(MAZE3D_RENDER_TARGET, jax.ffi.pycapsule(lib.JaxplanMaze3DRender), platform="cpu")
     return True
+
+
+@lru_cache(maxsize=None)
+def _load_mujoco() -> bool:
+    newest = max(f.stat().st_mtime for f in MUJOCO_SOURCES + HEADERS)
+    if not MUJOCO_LIBRARY.exists() or MUJOCO_LIBRARY.stat().st_mtime < newest:
+        state = "is older than its source" if MUJOCO_LIBRARY.exists() else "is not built"
+        warnings.warn(
+            f"jaxplan: the native C-MuJoCo step's library {state} (build it with `python -m jaxplan.kernels.native`,"
+            " which `make install` runs); the MuJoCo tasks' C backend steps through a Python callback",
+            stacklevel=2,
+        )
+        return False
+    import mujoco  # noqa: F401 (loads libmujoco first, so the rpath finds the same one)
+
+    lib = ctypes.cdll.LoadLibrary(str(MUJOCO_LIBRARY))
+    jax.ffi.register_ffi_target(MUJOCO_STEP_TARGET, jax.ffi.pycapsule(lib.JaxplanMujocoStep), platform="cpu")
+    jax.ffi.register_ffi_target(MUJOCO_INIT_TARGET, jax.ffi.pycapsule(lib.JaxplanMujocoInit), platform="cpu")
+    return True
+
+
+def mujoco_enabled() -> bool:
+    """Whether traced code steps C MuJoCo through the FFI target on CPU (built, not turned off)."""
+    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load_mujoco()
 
 
 MAX_ACTIONS, MAX_OFFSETS = 64, 49  # kMaxActions, kMaxOffsets in calvin_reverse.cc
@@ -238,3 +297,33 @@ def maze3d_render(walls, frame, camera, palette, shading, width: int, height: in
     call = jax.ffi.ffi_call(MAZE3D_RENDER_TARGET, outs, vmap_method="broadcast_all")
     return call(walls, frame, camera, palette=np.asarray(palette, np.float32).reshape(-1),
                 shading=np.asarray(shading, np.float32))
+
+
+def mujoco_step(model_address: int, state_bits, action, frame_skip: int, post_constraint: bool,
+                field_ids: tuple[int, ...], field_shapes: tuple[tuple[int, ...], ...]):
+    """``frame_skip`` C-MuJoCo steps of every environment (``native/mujoco_step.cc``):
+    ``state_bits`` (..., 2 * nstate) uint32, ``action`` (..., nu) float32; returns the new
+    state bits and the fields ``field_ids`` (float32, ``(...,) + field_shapes[k]``). The
+    mjModel at ``model_address`` must stay alive while the compiled program may run."""
+    if not _load_mujoco():
+        raise RuntimeError("jaxplan: the native C-MuJoCo step is not built (`python -m jaxplan.kernels.native`)")
+    lead = action.shape[:-1]
+    outs = (jax.ShapeDtypeStruct(state_bits.shape, jnp.uint32),
+            *(jax.ShapeDtypeStruct(lead + shape, jnp.float32) for shape in field_shapes))
+    call = jax.ffi.ffi_call(MUJOCO_STEP_TARGET, outs, vmap_method="broadcast_all")
+    return call(state_bits, action, model=np.int64(model_address), frame_skip=np.int64(frame_skip),
+                post_constraint=np.int64(bool(post_constraint)), fields=np.asarray(field_ids, np.int64))
+
+
+def mujoco_init(model_address: int, qpos, qvel, nstate: int, field_ids: tuple[int, ...],
+                field_shapes: tuple[tuple[int, ...], ...]):
+    """Gymnasium's reset of every environment (``mj_resetData``, qpos and qvel set,
+    ``mj_forward``): ``qpos`` (..., nq), ``qvel`` (..., nv) float32; returns the state bits
+    (..., 2 * nstate) and the fields as ``mujoco_step``."""
+    if not _load_mujoco():
+        raise RuntimeError("jaxplan: the native C-MuJoCo step is not built (`python -m jaxplan.kernels.native`)")
+    lead = qpos.shape[:-1]
+    outs = (jax.ShapeDtypeStruct(lead + (2 * nstate,), jnp.uint32),
+            *(jax.ShapeDtypeStruct(lead + shape, jnp.float32) for shape in field_shapes))
+    call = jax.ffi.ffi_call(MUJOCO_INIT_TARGET, outs, vmap_method="broadcast_all")
+    return call(qpos, qvel, model=np.int64(model_address), fields=np.asarray(field_ids, np.int64))

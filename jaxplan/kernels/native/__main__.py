@@ -6,7 +6,8 @@ import sys
 from jaxplan.kernels import _native
 
 try:
-    print(f"built {_native.build()}")
+    for built in _native.build():
+        print(f"built {built}")
 except (OSError, subprocess.CalledProcessError) as e:
-    print(f"jaxplan: native kernel build failed ({e}); the XLA backward will be used", file=sys.stderr)
+    print(f"jaxplan: native kernel build failed ({e}); the XLA forms (and the C backend's Python callback) will be used", file=sys.stderr)
     sys.exit(1)
