@@ -99,7 +99,9 @@ def test_interrupted_sweep_resumes_without_redoing(suite_file, tmp_path):
     assert second["configurations"] == ["momentum/easy/a", "momentum/hard/a"]
     assert second["started"] == resumed["provenance"]["started"] and first["started"] <= second["started"]
     assert all(s["git_commit"] == resumed["provenance"]["git_commit"] and "cpu" in s for s in (first, second))
-    assert all(s["native_cpu_kernels"] == resumed["provenance"]["device"]["native_cpu_kernels"] for s in (first, second))
+    device = resumed["provenance"]["device"]
+    assert all(s[k] == device[k] for s in (first, second) for k in ("native_cpu_kernels", "native_mujoco_step"))
+    assert isinstance(device["native_mujoco_step"], bool)
     assert [s["configurations"] for s in fresh["provenance"]["segments"]] == [first["configurations"]
                                                                               + second["configurations"]]
 

@@ -141,10 +141,15 @@ def _load() -> bool:
     return True
 
 
+def mujoco_library_current() -> bool:
+    """Whether ``MUJOCO_LIBRARY`` is built and newer than its sources (nothing is loaded)."""
+    newest = max(f.stat().st_mtime for f in MUJOCO_SOURCES + HEADERS)
+    return MUJOCO_LIBRARY.exists() and MUJOCO_LIBRARY.stat().st_mtime >= newest
+
+
 @lru_cache(maxsize=None)
 def _load_mujoco() -> bool:
-    newest = max(f.stat().st_mtime for f in MUJOCO_SOURCES + HEADERS)
-    if not MUJOCO_LIBRARY.exists() or MUJOCO_LIBRARY.stat().st_mtime < newest:
+    if not mujoco_library_current():
         state = "is older than its source" if MUJOCO_LIBRARY.exists() else "is not built"
         warnings.warn(
             f"jaxplan: the native C-MuJoCo step's library {state} (build it with `python -m jaxplan.kernels.native`,"

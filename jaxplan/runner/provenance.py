@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
@@ -66,8 +67,6 @@ def cpu_model() -> str:
 
 
 def device() -> dict[str, Any]:
-    import os
-
     import jax
 
     devs = jax.devices()
@@ -82,6 +81,8 @@ def device() -> dict[str, Any]:
         "load_average_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         # CALVIN's 2D reverse pass on CPU: native (jaxplan.kernels._native) or XLA's form
         "native_cpu_kernels": native_kernels(),
+        # The MuJoCo tasks' C backend: the FFI step or the Python callback (same numbers)
+        "native_mujoco_step": native_mujoco_step(),
     }
 
 
@@ -89,6 +90,12 @@ def native_kernels() -> bool:
     from jaxplan.kernels import _native
 
     return _native.enabled()
+
+
+def native_mujoco_step() -> bool:
+    from jaxplan.kernels import _native
+
+    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _native.mujoco_library_current()
 
 
 def now() -> str:
@@ -112,4 +119,5 @@ def segment(prov: dict[str, Any]) -> dict[str, Any]:
     dev = prov.get("device", {})
     return {"started": prov.get("started"), "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"),
             "cpu": dev.get("cpu"), "device_kind": dev.get("device_kind"),
-            "native_cpu_kernels": dev.get("native_cpu_kernels"), "command": prov.get("command")}
+            "native_cpu_kernels": dev.get("native_cpu_kernels"), "native_mujoco_step": dev.get("native_mujoco_step"),
+            "command": prov.get("command")}
