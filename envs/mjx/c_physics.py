@@ -21,9 +21,10 @@ read (``CData``) come out as float32, as MJX's do.
 On CPU the calls run as an XLA FFI target (``jaxplan/kernels/native/mujoco_step.cc``: the
 same C calls, without a Python callback's fixed cost and per-environment Python work);
 without its library, with ``JAXPLAN_NATIVE=0`` or on another platform, as a
-``pure_callback`` through the Python bindings. Either way the batch is split over threads,
-one scratch ``MjData`` each, in chunks of at least ``ENVS_PER_THREAD`` environments (the
-bindings release the GIL inside ``mj_step``). Both forms give the same bits
+``pure_callback`` through the Python bindings. Either way the batch is split over threads
+(the FFI step's: XLA's intra-op pool; the callback's: a pool of its own, the bindings
+releasing the GIL inside ``mj_step``), one scratch ``MjData`` each, in chunks of at least
+``ENVS_PER_THREAD`` environments. Both forms give the same bits
 (tests/test_c_physics.py). The C model is the MJCF's own, solver included (Humanoid keeps
 PGS, which MJX lacks).
 """
