@@ -300,20 +300,22 @@ def format_table(records: list[dict[str, Any]], suite: Any, preset_name: str) ->
         "",
     ]
 
-    def grid(text: Any) -> list[str]:
-        """Environments x batch sizes, each cell ``text(record)`` ("-" without a record or text)."""
+    def grid(text: Any, only: list[str] | None = None) -> list[str]:
+        """Environments (``only`` these) x batch sizes, each cell ``text(record)`` ("-"
+        without a record or text)."""
         rows = ["| environment | " + " | ".join(f"batch {b}" for b in batches) + " |", "|---|" + "---|" * len(batches)]
-        for s in settings:
+        for s in settings if only is None else only:
             cells = [text(cell[(s, b)]) if (s, b) in cell else None for b in batches]
             rows.append(f"| {s} | " + " | ".join("-" if c is None else c for c in cells) + " |")
         return rows
 
     def second_grid(metric: str, caption: list[str], text: Any) -> list[str]:
         """Another environments x batch sizes grid, of ``text(record)`` where the records have
-        ``metric``, under its caption; nothing where none has it."""
-        if not any(metric in r["metrics"] for r in records):
+        ``metric``, under its caption, for the environments measured so; nothing where none is."""
+        measured = [s for s in settings if any(metric in r["metrics"] for r in records if r["setting"] == s)]
+        if not measured:
             return []
-        return ["", *caption, ""] + grid(lambda r: text(r) if metric in r["metrics"] else None)
+        return ["", *caption, ""] + grid(lambda r: text(r) if metric in r["metrics"] else None, measured)
 
     lines += grid(lambda r: f"{_si(r['metrics']['steps_per_second'])} ({r['compile_seconds']:.1f})")
     lines += second_grid("steps_per_second_obs_dropped", [
