@@ -120,49 +120,53 @@ def build() -> list[Path]:
     return [_build_one(compile_command(), LIBRARY), _build_one(mujoco_compile_command(), MUJOCO_LIBRARY)]
 
 
-@lru_cache(maxsize=None)
-def _load() -> bool:
-    newest = max(f.stat().st_mtime for f in SOURCES + HEADERS)
-    if not LIBRARY.exists() or LIBRARY.stat().st_mtime < newest:
-        state = "is older than its sources" if LIBRARY.exists() else "is not built"
+def _current(library: Path, sources: tuple[Path, ...]) -> bool:
+    """Whether ``library`` is built and newer than ``sources`` and the headers."""
+    newest = max(f.stat().st_mtime for f in sources + HEADERS)
+    return library.exists() and library.stat().st_mtime >= newest
+
+
+def _load_library(library: Path, sources: tuple[Path, ...], what: str, otherwise: str,
+                  targets: dict[str, str]) -> bool:
+    """Register ``targets`` (FFI name -> exported symbol) of ``library``; False, with a
+    warning naming ``what`` and what happens ``otherwise``, when it is missing or stale."""
+    if not _current(library, sources):
+        state = "is older than its sources" if library.exists() else "is not built"
         warnings.warn(
-            f"jaxplan: the native CPU kernels' library {state} (build it with `python -m jaxplan.kernels.native`,"
-            " which `make install` runs); CALVIN's 2D backward, the plain 2D backup and the 3D mazes' renderer"
-            " use their slower XLA forms",
-            stacklevel=2,
+            f"jaxplan: {what} {state} (build it with `python -m jaxplan.kernels.native`, which `make install`"
+            f" runs); {otherwise}",
+            stacklevel=3,
         )
         return False
-    lib = ctypes.cdll.LoadLibrary(str(LIBRARY))
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxplanCalvinReverse2D), platform="cpu")
-    jax.ffi.register_ffi_target(TARGET_3D, jax.ffi.pycapsule(lib.JaxplanCalvinReverse3D), platform="cpu")
-    jax.ffi.register_ffi_target(FORWARD_3D_TARGET, jax.ffi.pycapsule(lib.JaxplanCalvinForward3D), platform="cpu")
-    jax.ffi.register_ffi_target(MOVES_TARGET, jax.ffi.pycapsule(lib.JaxplanMovesForward2D), platform="cpu")
-    jax.ffi.register_ffi_target(MAZE3D_RENDER_TARGET, jax.ffi.pycapsule(lib.JaxplanMaze3DRender), platform="cpu")
+    lib = ctypes.cdll.LoadLibrary(str(library))
+    for name, symbol in targets.items():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return True
+
+
+@lru_cache(maxsize=None)
+def _load() -> bool:
+    return _load_library(
+        LIBRARY, SOURCES, "the native CPU kernels' library",
+        "CALVIN's 2D backward, the plain 2D backup and the 3D mazes' renderer use their slower XLA forms",
+        {TARGET: "JaxplanCalvinReverse2D", TARGET_3D: "JaxplanCalvinReverse3D",
+         FORWARD_3D_TARGET: "JaxplanCalvinForward3D", MOVES_TARGET: "JaxplanMovesForward2D",
+         MAZE3D_RENDER_TARGET: "JaxplanMaze3DRender"})
 
 
 def mujoco_library_current() -> bool:
     """Whether ``MUJOCO_LIBRARY`` is built and newer than its sources (nothing is loaded)."""
-    newest = max(f.stat().st_mtime for f in MUJOCO_SOURCES + HEADERS)
-    return MUJOCO_LIBRARY.exists() and MUJOCO_LIBRARY.stat().st_mtime >= newest
+    return _current(MUJOCO_LIBRARY, MUJOCO_SOURCES)
 
 
 @lru_cache(maxsize=None)
 def _load_mujoco() -> bool:
-    if not mujoco_library_current():
-        state = "is older than its source" if MUJOCO_LIBRARY.exists() else "is not built"
-        warnings.warn(
-            f"jaxplan: the native C-MuJoCo step's library {state} (build it with `python -m jaxplan.kernels.native`,"
-            " which `make install` runs); the MuJoCo tasks' C backend steps through a Python callback",
-            stacklevel=2,
-        )
-        return False
     import mujoco  # noqa: F401 (loads libmujoco first, so the rpath finds the same one)
 
-    lib = ctypes.cdll.LoadLibrary(str(MUJOCO_LIBRARY))
-    jax.ffi.register_ffi_target(MUJOCO_STEP_TARGET, jax.ffi.pycapsule(lib.JaxplanMujocoStep), platform="cpu")
-    jax.ffi.register_ffi_target(MUJOCO_INIT_TARGET, jax.ffi.pycapsule(lib.JaxplanMujocoInit), platform="cpu")
-    return True
+    return _load_library(
+        MUJOCO_LIBRARY, MUJOCO_SOURCES, "the native C-MuJoCo step's library",
+        "the MuJoCo tasks' C backend steps through a Python callback",
+        {MUJOCO_STEP_TARGET: "JaxplanMujocoStep", MUJOCO_INIT_TARGET: "JaxplanMujocoInit"})
 
 
 def mujoco_enabled() -> bool:
