@@ -200,7 +200,7 @@ def test_settings_follow_the_thesis():
         setting_config("ppo", "corridor-3", batch_size=48)
 
 
-def test_suite_options_are_validated():
+def test_suite_options_are_validated(monkeypatch):
     assert training_config("soap", "corridor-10", {"total_steps": 6400}).total_steps == 6400
     assert training_config("soap", "corridor-10", {"steps_scale": 0.5}).total_steps == 20_000
     assert training_config("ppo", "cartpole", {}).total_steps == 100_000
@@ -225,7 +225,15 @@ def test_suite_options_are_validated():
 
     default = dict(training_config("ppo", "reacher", {}).env_kwargs)["backend"]
     assert key("reacher") == key("reacher", backend=default) != key("reacher", backend={"c": "mjx", "mjx": "c"}[default])
-    assert suite.resume_options(Configuration("s", "p", "ppo", "cartpole", "default", (0,), {"total_steps": 5}, 1)) == {"total_steps": 5}
+    cartpole = suite.resume_options(Configuration("s", "p", "ppo", "cartpole", "default", (0,), {"total_steps": 5}, 1))
+    assert cartpole["total_steps"] == 5 and "backend" not in cartpole
+    # so is the training config itself: an edited setting entry redoes the configuration
+    from jaxplan.agents import config as agents_config
+
+    before = key("reacher")
+    monkeypatch.setitem(agents_config.MUJOCO_HYPERPARAMETERS, "reacher",
+                        {**agents_config.MUJOCO_HYPERPARAMETERS["reacher"], "gamma": 0.95})
+    assert key("reacher") != before
 
 
 @pytest.mark.slow

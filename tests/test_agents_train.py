@@ -13,7 +13,10 @@ from conftest import named_leaves
 from envs import registry
 from envs.core import EnvParams, Environment
 from envs.spaces import Box
-from jaxplan.agents import TrainConfig, make_train, setting_config
+from jaxplan.agents import TrainConfig, get_algorithm, make_train, setting_config
+from jaxplan.agents import networks as nn
+from jaxplan.agents.config import MUJOCO_HYPERPARAMETERS, MUJOCO_TASKS
+from jaxplan.errors import ConfigError
 from jaxplan.runner.seeds import run_seeds
 
 
@@ -138,15 +141,99 @@ def test_observation_normalisation_in_training_and_frozen_in_evaluation():
         runs[True]["greedy_return"], runs[False]["greedy_return"])
 
 
-def test_mujoco_settings_are_rl_zoo_defaults_with_normalisation():
+def test_mujoco_settings_are_rl_zoo_tuned_entries():
+    ant = setting_config("soap", "ant")  # rl-zoo's Ant entry is SB3's PPO defaults
+    assert (ant.env, ant.total_steps, ant.n_envs, ant.n_steps, ant.batch_size, ant.n_epochs) == ("Ant-v5", 1_000_000, 1, 2048, 64, 10)
+    assert (ant.gamma, ant.gae_lambda, ant.learning_rate, ant.clip_range, ant.ent_coef, ant.vf_coef,
+            ant.max_grad_norm) == (0.99, 0.95, 3e-4, 0.2, 0.0, 0.5, 0.5)
+    assert (ant.hidden, ant.activation, ant.ortho_init, ant.log_std_init) == ((64, 64), "tanh", True, 0.0)
+    assert setting_config("ppo", "swimmer").gamma == 0.9999
     c = setting_config("soap", "hopper")
-    assert (c.env, c.total_steps, c.n_envs, c.n_steps, c.batch_size, c.n_epochs) == ("Hopper-v5", 1_000_000, 1, 2048, 64, 10)
-    assert (c.gamma, c.gae_lambda, c.learning_rate, c.clip_range, c.ent_coef) == (0.99, 0.95, 3e-4, 0.2, 0.0)
-    assert c.normalize_obs and not setting_config("ppo", "cartpole").normalize_obs
+    assert (c.env, c.n_steps, c.batch_size, c.n_epochs, c.gamma, c.gae_lambda, c.clip_range) == (
+        "Hopper-v5", 512, 32, 5, 0.999, 0.99, 0.2)
+    assert (c.learning_rate, c.ent_coef, c.vf_coef, c.max_grad_norm) == (9.80828e-5, 0.00229519, 0.835671, 0.7)
+    assert (c.hidden, c.activation, c.ortho_init, c.log_std_init) == ((256, 256), "relu", False, -2.0)
+    walker = setting_config("dac", "walker2d")  # tuned hyperparameters on the default network
+    assert (walker.n_steps, walker.n_epochs, walker.clip_range, walker.hidden, walker.activation) == (512, 20, 0.1, (64, 64), "tanh")
+    lstm = setting_config("ppo-lstm", "halfcheetah")  # the entry's hyperparameters, its own network
+    assert (lstm.n_steps, lstm.n_epochs, lstm.learning_rate) == (512, 20, 2.0633e-5)
+    assert (lstm.hidden, lstm.activation, lstm.ortho_init, lstm.log_std_init) == ((64, 64), "tanh", True, 0.0)
+    for task in MUJOCO_TASKS:  # every agent has a valid config on every task, normalize: true
+        for algorithm in ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac"):
+            t = setting_config(algorithm, task).validate()
+            assert t.normalize_obs and t.normalize_reward and t.total_steps == 1_000_000
+            assert t.rollout_size == MUJOCO_HYPERPARAMETERS[task].get("n_steps", 2048)
+    assert not setting_config("ppo", "cartpole").normalize_obs
     # PPO-LSTM's tuned CartPole entry (sb3-contrib, the authors' ppo_lstm.yml) has normalize: true
     lstm = setting_config("ppo-lstm", "cartpole")
     assert lstm.normalize_obs and lstm.normalize_reward and not setting_config("soap", "cartpole").normalize_reward
-    for algorithm in ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac"):  # every agent has a valid config
-        assert setting_config(algorithm, "reacher").validate().rollout_size == 2048
     env, params = registry.make(c.env)
     assert type(env).__name__ == "Hopper" and params.max_steps == 1000
+
+
+# The agents whose MLPs take the policy options, with their variant (PPO-LSTM's network is its own).
+MLP_AGENTS = [("ppo", "default"), ("a2c", "default"), ("ppoc", "default"), ("ppoc", "authors"),
+              ("soap", "default"), ("ppoem", "default"), ("dac", "default")]
+# make test trains three of them (one per forward helper: ppo, ppoc, soap); make test-all all
+ACTIVATION_AGENTS = [a if a[0] in ("ppo", "soap") or a == ("ppoc", "default") else pytest.param(*a, marks=pytest.mark.slow)
+                     for a in MLP_AGENTS]
+
+
+def _tanh_is_not_called(x):
+    raise AssertionError("an MLP ran tanh where the config says relu")
+
+
+@pytest.mark.parametrize("algorithm,variant", ACTIVATION_AGENTS)
+def test_every_agent_runs_its_mlps_with_the_configured_activation(algorithm, variant, monkeypatch):
+    """A training whose config says relu runs, acting, valuing and in the loss, without
+    one call of tanh through an MLP; the same training with tanh does call it."""
+    monkeypatch.setitem(nn.ACTIVATIONS, "tanh", _tanh_is_not_called)
+    config = TrainConfig(algorithm=algorithm, variant=variant, env="PointTarget-test", total_steps=64, n_steps=32,
+                         batch_size=32, n_epochs=1, hidden=(8, 8), activation="relu", eval_envs=2)
+    out = jax.jit(make_train(config))(jax.random.key(0))
+    assert np.isfinite(float(out["final_value_loss"]))
+    with pytest.raises(AssertionError, match="ran tanh"):
+        jax.jit(make_train(config.replace(activation="tanh")))(jax.random.key(0))
+
+
+def _dense_layers(tree, path=""):
+    """(path, layer) of every {"w", "b"} dense layer in a parameter tree."""
+    if isinstance(tree, dict) and set(tree) == {"w", "b"}:
+        yield path, tree
+    elif isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from _dense_layers(v, f"{path}/{k}")
+    elif isinstance(tree, (list, tuple)):
+        for i, v in enumerate(tree):
+            yield from _dense_layers(v, f"{path}/{i}")
+
+
+@pytest.mark.parametrize("algorithm,variant", MLP_AGENTS)
+def test_orthogonal_init_off_is_pytorchs_default_and_log_std_starts_at_its_option(algorithm, variant):
+    spec = nn.ActionSpec(False, 3, (-1.0,) * 3, (1.0,) * 3)
+    base = TrainConfig(algorithm=algorithm, variant=variant, hidden=(48, 48))
+    algo = get_algorithm(algorithm, variant)
+    ortho = algo.init_params(jax.random.key(1), 20, spec, base)
+    torch = algo.init_params(jax.random.key(1), 20, spec, base.replace(ortho_init=False, log_std_init=-2.0))
+    for (path, o), (_, t) in zip(_dense_layers(ortho), _dense_layers(torch)):
+        w, b, fan_in = np.asarray(t["w"]), np.asarray(t["b"]), t["w"].shape[0]
+        bound = 1 / np.sqrt(fan_in)  # torch.nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), weights and bias
+        assert np.abs(w).max() <= bound and np.abs(b).max() <= bound and np.any(b != 0), path
+        assert w.std() == pytest.approx(bound / np.sqrt(3), rel=0.25), path
+        assert np.all(np.asarray(o["b"]) == 0), path  # SB3's orthogonal init zeroes the biases
+        wo = np.asarray(o["w"])
+        gram = wo.T @ wo if wo.shape[0] >= wo.shape[1] else wo @ wo.T
+        gain2 = gram[0, 0]
+        np.testing.assert_allclose(gram, gain2 * np.eye(len(gram)), atol=1e-4 + 1e-3 * gain2, err_msg=path)
+    assert sum(1 for _ in _dense_layers(torch)) >= 5
+    np.testing.assert_array_equal(np.asarray(torch["head"]["log_std"]), -2.0)
+    np.testing.assert_array_equal(np.asarray(ortho["head"]["log_std"]), 0.0)
+
+
+def test_policy_options_are_refused_where_they_do_not_apply():
+    with pytest.raises(ConfigError, match="ppo-lstm's network is its own"):
+        TrainConfig(algorithm="ppo-lstm", activation="relu").validate()
+    with pytest.raises(ConfigError, match="NatureCNN"):
+        TrainConfig(network="cnn", ortho_init=False).validate()
+    with pytest.raises(ConfigError, match="allowed: tanh, relu"):
+        TrainConfig(activation="gelu").validate()

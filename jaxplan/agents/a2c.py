@@ -36,11 +36,11 @@ class A2C(ActorCritic):
 
     def loss(self, params, batch, config, spec, clip):
         x = features(params, batch["obs"])
-        dist = policy_dist(params, x, spec)
+        dist = policy_dist(params, x, spec, config.activation)
         logp = nn.log_prob(params["head"], dist, batch["action"], spec)[..., 0]
         adv = normalize(batch["adv"]) if config.normalize_advantage else batch["adv"]
         policy_loss = -jnp.mean(logp * adv)
-        value_loss = jnp.mean((batch["ret"] - state_value(params, x)) ** 2)
+        value_loss = jnp.mean((batch["ret"] - state_value(params, x, config.activation)) ** 2)
         ent = nn.entropy(params["head"], dist, spec)[..., 0].mean()
         loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * ent
         return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent}

@@ -8,10 +8,12 @@ over them (e.g. learning rates) inside one compiled program.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from flax import struct
 
+from jaxplan.agents.networks import ACTIVATIONS
 from jaxplan.errors import ConfigError
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "ppoc", "soap", "ppoem", "ppo-lstm", "dac", "a2c")
@@ -35,6 +37,32 @@ CORRIDOR_STEPS: dict[int, int] = {3: 8_000, 10: 40_000, 20: 100_000}
 MUJOCO_TASKS: dict[str, str] = {
     "ant": "Ant-v5", "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5", "humanoid": "Humanoid-v5",
     "reacher": "Reacher-v5", "swimmer": "Swimmer-v5", "walker2d": "Walker2d-v5",
+}
+# rl-zoo's tuned PPO entries for the MuJoCo tasks (DLR-RM/rl-baselines3-zoo,
+# hyperparams/ppo.yml): what each sets beyond SB3's PPO defaults (TrainConfig's
+# hyperparameters, with MUJOCO_DEFAULTS' rollout and minibatch). Every entry also has
+# `normalize: true` (VecNormalize: observations and rewards), one env and, in the thesis,
+# 1e6 steps (rl-zoo's Humanoid entry is for 1e7).
+MUJOCO_DEFAULTS: dict[str, Any] = dict(n_envs=1, n_steps=2048, batch_size=64, total_steps=1_000_000,
+                                       normalize_obs=True, normalize_reward=True)
+# rl-zoo's policy_kwargs of three entries: dict(log_std_init=-2, ortho_init=False,
+# activation_fn=nn.ReLU, net_arch=dict(pi=[256, 256], vf=[256, 256])).
+_RELU_256: dict[str, Any] = dict(hidden=(256, 256), activation="relu", ortho_init=False, log_std_init=-2.0)
+# The TrainConfig fields that are policy_kwargs (the network), not the algorithm's hyperparameters.
+POLICY_OPTIONS: tuple[str, ...] = ("hidden", "activation", "ortho_init", "log_std_init")
+MUJOCO_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
+    "ant": {},
+    "halfcheetah": dict(batch_size=64, n_steps=512, gamma=0.98, learning_rate=2.0633e-5, ent_coef=0.000401762,
+                        clip_range=0.1, n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096, **_RELU_256),
+    "hopper": dict(batch_size=32, n_steps=512, gamma=0.999, learning_rate=9.80828e-5, ent_coef=0.00229519,
+                   clip_range=0.2, n_epochs=5, gae_lambda=0.99, max_grad_norm=0.7, vf_coef=0.835671, **_RELU_256),
+    "humanoid": dict(batch_size=256, n_steps=512, gamma=0.95, learning_rate=3.56987e-5, ent_coef=0.00238306,
+                     clip_range=0.3, n_epochs=5, gae_lambda=0.9, max_grad_norm=2.0, vf_coef=0.431892, **_RELU_256),
+    "reacher": dict(batch_size=32, n_steps=512, gamma=0.9, learning_rate=1.04019e-4, ent_coef=7.52585e-08,
+                    clip_range=0.3, n_epochs=5, gae_lambda=1.0, max_grad_norm=0.9, vf_coef=0.950368),
+    "swimmer": dict(gamma=0.9999),
+    "walker2d": dict(batch_size=32, n_steps=512, gamma=0.99, learning_rate=5.05041e-5, ent_coef=0.000585045,
+                     clip_range=0.1, n_epochs=20, gae_lambda=0.95, max_grad_norm=1.0, vf_coef=0.871923),
 }
 SETTINGS: tuple[str, ...] = tuple(f"corridor-{n}" for n in CORRIDOR_STEPS) + ("cartpole",) + tuple(MUJOCO_TASKS)
 
@@ -70,6 +98,9 @@ class TrainConfig:
     n_epochs: int = _static(10)
     n_options: int = _static(4)
     hidden: tuple[int, ...] = _static((64, 64))  # policy / value / transition MLPs
+    activation: str = _static("tanh")  # those MLPs' activation (networks.ACTIVATIONS; SB3's activation_fn)
+    ortho_init: bool = _static(True)  # SB3's orthogonal init; False: PyTorch's default init (networks.layer_gain)
+    log_std_init: float = _static(0.0)  # Gaussian policies' initial log std (SB3's log_std_init)
     mixer_dim: int = _static(128)  # SOAP/PPOEM transition feature mixer width
     lstm_hidden: int = _static(64)
     anneal_lr: bool = _static(False)  # lr * progress_remaining (rl-zoo "lin_")
@@ -112,10 +143,19 @@ class TrainConfig:
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs", "n_options"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"unknown activation {self.activation!r}; allowed: {', '.join(ACTIVATIONS)}")
         if self.network not in NETWORKS:
             raise ConfigError(f"unknown network {self.network!r}; allowed: {', '.join(NETWORKS)}")
         if self.algorithm not in NETWORKS[self.network]:
             raise ConfigError(f"network {self.network!r} is for {', '.join(NETWORKS[self.network])}, not {self.algorithm}")
+        if self.algorithm == "ppo-lstm" or self.network == "cnn":
+            own = ("ppo-lstm's network is its own (ReLU layers, PyTorch init)" if self.algorithm == "ppo-lstm"
+                   else "the cnn network is NatureCNN (ReLU, orthogonal init)")
+            defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+            for name in ("activation", "ortho_init"):
+                if getattr(self, name) != defaults[name]:
+                    raise ConfigError(f"{name} is an option of the mlp agents' networks; {own}")
         if self.network == "cnn" and self.normalize_obs:
             raise ConfigError("normalize_obs is for flat observations; the cnn network scales its image channels to [0, 1]")
         if self.optimizer not in OPTIMIZERS:
@@ -155,10 +195,12 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
     with sb3-contrib's tuned entry (the authors' ``ppo_lstm.yml``): the same plus
     ``normalize: true``, i.e. VecNormalize's observation normalisation and reward scaling.
     MuJoCo tasks (ant, halfcheetah, hopper, humanoid, reacher, swimmer, walker2d): rl-zoo's
-    PPO defaults with observation normalisation ("normalize: true"): 1 env,
-    n_steps 2048, batch 64 (PPO-LSTM: 64-step chunks of the rollout), 10 epochs, gamma 0.99,
-    lambda 0.95, lr 3e-4, clip 0.2, 1e6 steps.
-    (rl-zoo's VecNormalize also scales rewards; only observations are normalised here.)
+    tuned PPO entry of each task (``MUJOCO_HYPERPARAMETERS`` over SB3's PPO defaults,
+    ``MUJOCO_DEFAULTS``), observation normalisation and reward scaling ("normalize: true"),
+    1 env, 1e6 steps, for every agent (the thesis trains all of them with these entries).
+    PPO-LSTM takes the entry's hyperparameters but keeps its own network (the thesis'
+    policy_kwargs for it, ``jaxplan.agents.ppo_lstm``), so not the entry's
+    ``POLICY_OPTIONS``; its minibatches are batch_size-step chunks of the rollout.
     A2C (a MiniWorld baseline, not one of the thesis' SOAP-chapter agents): the setting's
     environment, envs, budget and normalisation with SB3's A2C hyperparameters
     (``ALGORITHM_DEFAULTS``) instead of the PPO ones (rl-zoo's A2C CartPole-v1 entry is
@@ -183,13 +225,12 @@ def setting_config(algorithm: str, setting: str, **overrides: Any) -> TrainConfi
             normalize_obs=algorithm == "ppo-lstm", normalize_reward=algorithm == "ppo-lstm",
         )
     elif setting in MUJOCO_TASKS:
-        # PPO-LSTM's minibatches are 64-step chunks of the one env's rollout, each from its
-        # stored memory (agents/core._minibatches), as sb3-contrib's recurrent buffer.
-        base = dict(
-            env=MUJOCO_TASKS[setting], env_kwargs=(), total_steps=1_000_000, n_envs=1, n_steps=2048,
-            batch_size=64, n_epochs=10, gamma=0.99, gae_lambda=0.95, ent_coef=0.0,
-            learning_rate=3e-4, clip_range=0.2, normalize_obs=True,
-        )
+        # PPO-LSTM's minibatches are batch_size-step chunks of the one env's rollout, each from
+        # its stored memory (agents/core._minibatches), as sb3-contrib's recurrent buffer.
+        entry = MUJOCO_HYPERPARAMETERS[setting]
+        if algorithm == "ppo-lstm":
+            entry = {k: v for k, v in entry.items() if k not in POLICY_OPTIONS}
+        base = dict(env=MUJOCO_TASKS[setting], env_kwargs=(), **{**MUJOCO_DEFAULTS, **entry})
     else:
         raise ConfigError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
     base.update(ALGORITHM_DEFAULTS.get(algorithm, {}))

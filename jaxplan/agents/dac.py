@@ -10,7 +10,7 @@ The option framework read as two MDPs, both optimised with PPO in one update:
 Each gets its own GAE (the record's value is the pair [V_H, Q]). As the thesis authors'
 DAC (their repository's ``dac`` package) builds and trains it:
 
-* networks: policy and value MLPs as PPOC's, and a third MLP (2 x 64 tanh) of its own
+* networks: policy and value MLPs as PPOC's, and a third MLP (as wide, same activation) of its own
   under the policy over options Linear(-> O) and the terminations sigmoid(Linear(-> O)),
   both with orthogonal gain 1 (``ppoc.option_critic_init(..., option_network=True)``; the
   intra-option heads keep gain 0.01);
@@ -58,7 +58,7 @@ class DAC(OptionCriticAgent):
                 "ret_high": ret[..., 0], "ret_low": ret[..., 1]}
 
     def loss(self, params, batch, config, spec, clip):
-        dist, option_logits, termination, q = option_critic_forward(params, batch["obs"], spec, config.n_options)
+        dist, option_logits, termination, q = option_critic_forward(params, batch["obs"], spec, config.n_options, config.activation)
         option = batch["option"]
         logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
         low_loss = -ppo_clip_objective(jnp.exp(logp - batch["logp"]), normalize(batch["adv_low"]), clip).mean()

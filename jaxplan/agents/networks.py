@@ -3,7 +3,9 @@
 Parameters are plain dicts of arrays (pytrees). Initialisation follows Stable Baselines 3:
 orthogonal weights with per-layer gains (sqrt(2) hidden, 0.01 policy head, 1 value head)
 and zero biases, or PyTorch's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)) where SB3 turns
-orthogonal init off (the recurrent baseline). Layers broadcast over leading axes.
+orthogonal init off (the recurrent baseline, and ``TrainConfig.ortho_init`` False: SB3's
+``ortho_init=False``, ``layer_gain``). The MLPs' activation is SB3's ``activation_fn``
+(``ACTIVATIONS``; tanh by default). Layers broadcast over leading axes.
 
 How a network reads an observation is ``observation_input``: the MLP agents read it
 flattened (SB3's FlattenExtractor); the CNN policy (SB3's NatureCNN) reads a float image of
@@ -25,6 +27,8 @@ from jaxplan.errors import ConfigError
 
 Params = dict[str, Any]
 SQRT2 = math.sqrt(2.0)
+# SB3's policy_kwargs activation_fn: nn.Tanh (its default) or nn.ReLU (rl-zoo's tuned MuJoCo entries)
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {"tanh": jnp.tanh, "relu": jax.nn.relu}
 
 
 # --- layers -----------------------------------------------------------------------------
@@ -66,6 +70,12 @@ def dense(p: Params, x: jax.Array) -> jax.Array:
     return x @ p["w"] + p["b"]
 
 
+def layer_gain(config: Any, gain: float) -> float | None:
+    """``gain`` where ``config.ortho_init`` (SB3's orthogonal init), else None: PyTorch's
+    default init for every layer, as SB3 skips its whole orthogonal pass on ``ortho_init=False``."""
+    return gain if config.ortho_init else None
+
+
 def mlp_init(key: jax.Array, n_in: int, sizes: Sequence[int], gain: float | None = SQRT2) -> list[Params]:
     keys = jax.random.split(key, max(len(sizes), 1))
     layers, d = [], n_in
@@ -75,10 +85,17 @@ def mlp_init(key: jax.Array, n_in: int, sizes: Sequence[int], gain: float | None
     return layers
 
 
-def mlp(layers: Sequence[Params], x: jax.Array, activation: Callable = jnp.tanh) -> jax.Array:
-    """SB3's MlpExtractor branch: activation after every layer (including the last)."""
+def torso_init(key: jax.Array, n_in: int, config: Any) -> list[Params]:
+    """One MLP branch of ``config.hidden`` widths (policy, value or transition), hidden gain
+    sqrt(2) (``layer_gain``)."""
+    return mlp_init(key, n_in, config.hidden, layer_gain(config, SQRT2))
+
+
+def mlp(layers: Sequence[Params], x: jax.Array, activation: str = "tanh") -> jax.Array:
+    """SB3's MlpExtractor branch: ``ACTIVATIONS[activation]`` after every layer (including the last)."""
+    fn = ACTIVATIONS[activation]
     for p in layers:
-        x = activation(dense(p, x))
+        x = fn(dense(p, x))
     return x
 
 
@@ -185,11 +202,14 @@ class ActionSpec:
         return jnp.clip(action, jnp.asarray(self.low), jnp.asarray(self.high))
 
 
-def head_init(key: jax.Array, n_in: int, spec: ActionSpec, n_heads: int, gain: float | None = 0.01) -> Params:
-    """Action head for ``n_heads`` sub-policies: logits (or means) Linear(n_in -> heads * n)."""
+def head_init(key: jax.Array, n_in: int, spec: ActionSpec, n_heads: int, gain: float | None = 0.01,
+              log_std_init: float = 0.0) -> Params:
+    """Action head for ``n_heads`` sub-policies: logits (or means) Linear(n_in -> heads * n);
+    for a box, a state-independent log std per head and dimension, started at SB3's
+    ``log_std_init``."""
     p = {"dense": dense_init(key, n_in, n_heads * spec.n, gain)}
     if not spec.discrete:
-        p["log_std"] = jnp.zeros((n_heads, spec.n), jnp.float32)  # SB3 log_std_init = 0
+        p["log_std"] = jnp.full((n_heads, spec.n), log_std_init, jnp.float32)
     return p
 
 

@@ -1,7 +1,8 @@
 """PPO without memory (Schulman et al. 2017), SB3's MlpPolicy: the memoryless baseline.
 
-Separate policy and value MLPs (2 x 64, tanh) on the flattened observation; policy head
-Linear(64 -> A) (orthogonal gain 0.01), value head Linear(64 -> 1) (gain 1).
+Separate policy and value MLPs (``config.hidden``, 2 x 64 tanh by default; ``config.activation``)
+on the flattened observation; policy head Linear(64 -> A) (orthogonal gain 0.01), value head
+Linear(64 -> 1) (gain 1); PyTorch's default init instead where ``config.ortho_init`` is off.
 Loss = -mean min(r A, clip(r) A) + vf_coef mean (R - V)^2 - ent_coef mean H, with the
 advantages A normalised per minibatch.
 
@@ -34,11 +35,11 @@ def actor_critic_init(key: jax.Array, obs_dim: int | tuple[int, int, int], spec:
         torso = {"cnn": nn.nature_cnn_init(k_pi, obs_dim)}
     else:
         width = config.hidden[-1]
-        torso = {"pi": nn.mlp_init(k_pi, obs_dim, config.hidden), "vf": nn.mlp_init(k_vf, obs_dim, config.hidden)}
+        torso = {"pi": nn.torso_init(k_pi, obs_dim, config), "vf": nn.torso_init(k_vf, obs_dim, config)}
     return {
         **torso,
-        "head": nn.head_init(k_head, width, spec, 1, gain=0.01),
-        "value": nn.dense_init(k_value, width, 1, gain=1.0),
+        "head": nn.head_init(k_head, width, spec, 1, gain=nn.layer_gain(config, 0.01), log_std_init=config.log_std_init),
+        "value": nn.dense_init(k_value, width, 1, gain=nn.layer_gain(config, 1.0)),
     }
 
 
@@ -48,15 +49,15 @@ def features(params: Params, obs: jax.Array) -> jax.Array:
     return nn.nature_cnn(params["cnn"], obs) if "cnn" in params else obs
 
 
-def policy_dist(params: Params, x: jax.Array, spec: ActionSpec) -> jax.Array:
+def policy_dist(params: Params, x: jax.Array, spec: ActionSpec, activation: str = "tanh") -> jax.Array:
     """Action distribution parameters, shape (..., 1, n), from the features ``x``."""
-    latent = nn.mlp(params["pi"], x) if "pi" in params else x
+    latent = nn.mlp(params["pi"], x, activation) if "pi" in params else x
     return nn.head_apply(params["head"], latent, spec, 1)
 
 
-def state_value(params: Params, x: jax.Array) -> jax.Array:
+def state_value(params: Params, x: jax.Array, activation: str = "tanh") -> jax.Array:
     """V from the features ``x``."""
-    latent = nn.mlp(params["vf"], x) if "vf" in params else x
+    latent = nn.mlp(params["vf"], x, activation) if "vf" in params else x
     return nn.dense(params["value"], latent)[..., 0]
 
 
@@ -68,14 +69,14 @@ class ActorCritic(Algorithm):
 
     def act(self, params, memory, obs, key, config, spec, greedy):
         x = features(params, obs)
-        dist = policy_dist(params, x, spec)
+        dist = policy_dist(params, x, spec, config.activation)
         head = jnp.zeros((), jnp.int32)
         action = nn.mode_head(dist, head, spec) if greedy else nn.sample_head(key, params["head"], dist, head, spec)
         logp = nn.log_prob(params["head"], dist, action, spec)[0]
-        return action, memory, {"value": state_value(params, x), "logp": logp}
+        return action, memory, {"value": state_value(params, x, config.activation), "logp": logp}
 
     def value(self, params, memory, obs, config, spec):
-        return state_value(params, features(params, obs))
+        return state_value(params, features(params, obs), config.activation)
 
 
 class PPO(ActorCritic):
@@ -87,11 +88,11 @@ class PPO(ActorCritic):
 
     def loss(self, params, batch, config, spec, clip):
         x = features(params, batch["obs"])
-        dist = policy_dist(params, x, spec)
+        dist = policy_dist(params, x, spec, config.activation)
         logp = nn.log_prob(params["head"], dist, batch["action"], spec)[..., 0]
         ratio = jnp.exp(logp - batch["logp"])
         policy_loss = -ppo_clip_objective(ratio, normalize(batch["adv"]), clip).mean()
-        value_loss = jnp.mean((batch["ret"] - state_value(params, x)) ** 2)
+        value_loss = jnp.mean((batch["ret"] - state_value(params, x, config.activation)) ** 2)
         ent = nn.entropy(params["head"], dist, spec)[..., 0].mean()
         loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * ent
         return loss, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent}

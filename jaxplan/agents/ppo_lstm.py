@@ -3,7 +3,8 @@ configure it: ``lstm_hidden_size=64, enable_critic_lstm=True, net_arch=dict(pi=[
 vf=[64]), activation_fn=ReLU, ortho_init=False``; docs/reference.md#option-agents).
 
 Separate actor and critic LSTMs (64 each) on the flattened observation, each followed by
-one 64-unit ReLU layer and a linear head (PyTorch default init). The hidden states reset
+one 64-unit ReLU layer and a linear head (PyTorch default init; ``config.activation`` and
+``config.ortho_init`` do not apply, ``config.log_std_init`` does). The hidden states reset
 to zero at episode starts. Training replays whole stored rollout sequences: each env's
 rollout is re-run from the LSTM state it started with, resetting where episodes began,
 so the gradient flows through time (truncated at the rollout boundary).
@@ -42,7 +43,7 @@ class PPOLSTM(Algorithm):
             "critic_lstm": nn.lstm_init(ks[1], obs_dim, H),
             "pi_fc": nn.dense_init(ks[2], H, width, gain=None),
             "vf_fc": nn.dense_init(ks[3], H, width, gain=None),
-            "head": nn.head_init(ks[4], width, spec, 1, gain=None),
+            "head": nn.head_init(ks[4], width, spec, 1, gain=None, log_std_init=config.log_std_init),
             "value": nn.dense_init(ks[5], width, 1, gain=None),
         }
 

@@ -37,29 +37,30 @@ def option_critic_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config,
     own instead (DAC, as the thesis authors build it)."""
     O, width = config.n_options, config.hidden[-1]
     k_pi, k_vf, *ks = jax.random.split(key, 7 if option_network else 6)
-    params = {"pi": nn.mlp_init(k_pi, obs_dim, config.hidden), "vf": nn.mlp_init(k_vf, obs_dim, config.hidden)}
+    params = {"pi": nn.torso_init(k_pi, obs_dim, config), "vf": nn.torso_init(k_vf, obs_dim, config)}
     if option_network:
         k_trans, *ks = ks
-        params["trans"] = nn.mlp_init(k_trans, obs_dim, config.hidden)
+        params["trans"] = nn.torso_init(k_trans, obs_dim, config)
     k_head, k_option, k_termination, k_q = ks
+    gain = lambda g: nn.layer_gain(config, g)  # noqa: E731
     return {
         **params,
-        "head": nn.head_init(k_head, width, spec, O, gain=0.01),
-        "option": nn.dense_init(k_option, width, O, gain=option_gain),
-        "termination": nn.dense_init(k_termination, width, O, gain=option_gain),
-        "q": nn.dense_init(k_q, width, O, gain=1.0),
+        "head": nn.head_init(k_head, width, spec, O, gain=gain(0.01), log_std_init=config.log_std_init),
+        "option": nn.dense_init(k_option, width, O, gain=gain(option_gain)),
+        "termination": nn.dense_init(k_termination, width, O, gain=gain(option_gain)),
+        "q": nn.dense_init(k_q, width, O, gain=gain(1.0)),
     }
 
 
-def option_critic_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
+def option_critic_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int, activation: str = "tanh"):
     """(action dists (..., O, n), option logits (..., O), termination probs (..., O), Q (..., O)).
     The option heads read the "trans" MLP where the parameters have one, else the policy MLP."""
-    latent = nn.mlp(params["pi"], obs)
+    latent = nn.mlp(params["pi"], obs, activation)
     dist = nn.head_apply(params["head"], latent, spec, n_options)
-    option_latent = nn.mlp(params["trans"], obs) if "trans" in params else latent
+    option_latent = nn.mlp(params["trans"], obs, activation) if "trans" in params else latent
     option_logits = nn.dense(params["option"], option_latent)
     termination = jax.nn.sigmoid(nn.dense(params["termination"], option_latent))
-    q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
+    q = nn.dense(params["q"], nn.mlp(params["vf"], obs, activation))
     return dist, option_logits, termination, q
 
 
@@ -88,9 +89,9 @@ def termination_advantage(q: jax.Array, option_policy: jax.Array, prev_option: j
 
 
 def termination_loss(params: Params, obs: jax.Array, prev_option: jax.Array, start: jax.Array,
-                     spec: ActionSpec, n_options: int, margin: float | jax.Array) -> jax.Array:
+                     spec: ActionSpec, n_options: int, margin: float | jax.Array, activation: str = "tanh") -> jax.Array:
     """mean over non-start steps of beta(s_t, z_{t-1}) * termination_advantage (to minimise)."""
-    _, option_logits, termination, q = option_critic_forward(params, obs, spec, n_options)
+    _, option_logits, termination, q = option_critic_forward(params, obs, spec, n_options, activation)
     adv = termination_advantage(q, jax.nn.softmax(option_logits, axis=-1), prev_option, margin)
     mask = 1.0 - start.astype(jnp.float32)
     return jnp.sum(mask * _pick(termination, prev_option) * adv) / jnp.maximum(mask.sum(), 1.0)
@@ -107,7 +108,7 @@ class OptionCriticAgent(Algorithm):
 
     def _forward(self, params, memory, obs, config, spec):
         """(action dists, P(. | s, z_prev), Q(s, .)) for one env."""
-        dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options)
+        dist, option_logits, termination, q = option_critic_forward(params, obs, spec, config.n_options, config.activation)
         probs = option_choice_probs(termination, jax.nn.softmax(option_logits), memory["option"], memory["start"])
         return dist, probs, q
 
@@ -147,7 +148,7 @@ class PPOC(OptionCriticAgent):
 
     def loss(self, params, batch, config, spec, clip):
         O = config.n_options
-        dist, option_logits, _, q = option_critic_forward(params, batch["obs"], spec, O)
+        dist, option_logits, _, q = option_critic_forward(params, batch["obs"], spec, O, config.activation)
         option = batch["option"]
         logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
         adv = normalize(batch["adv"])
@@ -157,7 +158,7 @@ class PPOC(OptionCriticAgent):
         option_loss = -jnp.mean(_pick(log_option_policy, option) * adv)
         option_entropy = -jnp.mean(jnp.sum(jnp.exp(log_option_policy) * log_option_policy, axis=-1))
         term_loss = termination_loss(params, batch["obs"], batch["prev_option"], batch["start"], spec, O,
-                                     config.termination_reg)
+                                     config.termination_reg, config.activation)
         ent = _pick(nn.entropy(params["head"], dist, spec), option).mean()
         loss = (policy_loss + config.vf_coef * value_loss - config.ent_coef * ent + option_loss
                 - config.option_ent_coef * option_entropy + term_loss)
@@ -168,30 +169,31 @@ class PPOC(OptionCriticAgent):
 # --- the thesis authors' PPOC (their repository's form, variant "authors") ----------------
 
 def authors_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config) -> Params:
-    """Policy, value and a third "option" MLP (2 x 64 tanh each); on the option MLP the
+    """Policy, value and a third "option" MLP (``config.hidden``, 2 x 64 tanh by default); on the option MLP the
     policy over options Linear(-> O) and one switch unit Linear(-> 1) (orthogonal gain 1),
     on the policy MLP the intra-option heads Linear(-> O A) (gain 0.01), on the value MLP
     Q(s, .) Linear(-> O) (gain 1)."""
     O, width = config.n_options, config.hidden[-1]
     ks = jax.random.split(key, 7)
+    gain = lambda g: nn.layer_gain(config, g)  # noqa: E731
     return {
-        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
-        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
-        "trans": nn.mlp_init(ks[2], obs_dim, config.hidden),
-        "head": nn.head_init(ks[3], width, spec, O, gain=0.01),
-        "option": nn.dense_init(ks[4], width, O, gain=1.0),
-        "switch": nn.dense_init(ks[5], width, 1, gain=1.0),
-        "q": nn.dense_init(ks[6], width, O, gain=1.0),
+        "pi": nn.torso_init(ks[0], obs_dim, config),
+        "vf": nn.torso_init(ks[1], obs_dim, config),
+        "trans": nn.torso_init(ks[2], obs_dim, config),
+        "head": nn.head_init(ks[3], width, spec, O, gain=gain(0.01), log_std_init=config.log_std_init),
+        "option": nn.dense_init(ks[4], width, O, gain=gain(1.0)),
+        "switch": nn.dense_init(ks[5], width, 1, gain=gain(1.0)),
+        "q": nn.dense_init(ks[6], width, O, gain=gain(1.0)),
     }
 
 
-def authors_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int):
+def authors_forward(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int, activation: str = "tanh"):
     """(action dists (..., O, n), log pi_Omega(.|s) (..., O), switch probability (...), Q (..., O))."""
-    dist = nn.head_apply(params["head"], nn.mlp(params["pi"], obs), spec, n_options)
-    latent = nn.mlp(params["trans"], obs)
+    dist = nn.head_apply(params["head"], nn.mlp(params["pi"], obs, activation), spec, n_options)
+    latent = nn.mlp(params["trans"], obs, activation)
     log_option_policy = jax.nn.log_softmax(nn.dense(params["option"], latent), axis=-1)
     switch = jax.nn.sigmoid(nn.dense(params["switch"], latent))[..., 0]
-    q = nn.dense(params["q"], nn.mlp(params["vf"], obs))
+    q = nn.dense(params["q"], nn.mlp(params["vf"], obs, activation))
     return dist, log_option_policy, switch, q
 
 
@@ -249,7 +251,7 @@ class PPOCAuthors(Algorithm):
         return option_memory(0, True)
 
     def act(self, params, memory, obs, key, config, spec, greedy):
-        dist, log_option_policy, switch, q = authors_forward(params, obs, spec, config.n_options)
+        dist, log_option_policy, switch, q = authors_forward(params, obs, spec, config.n_options, config.activation)
         k_first, k_action, k_switch, k_next = jax.random.split(key, 4)
 
         def draw(k):
@@ -267,7 +269,7 @@ class PPOCAuthors(Algorithm):
         return action, option_memory(option_next, False), record
 
     def value(self, params, memory, obs, config, spec):
-        return authors_forward(params, obs, spec, config.n_options)[3]
+        return authors_forward(params, obs, spec, config.n_options, config.activation)[3]
 
     def prepare(self, traj: Transition, next_values, config):
         rec = traj.record
@@ -277,7 +279,7 @@ class PPOCAuthors(Algorithm):
                 "adv": _pick(adv, rec["option"]), "ret": _pick(ret, rec["option"])}
 
     def loss(self, params, batch, config, spec, clip):
-        dist, log_option_policy, switch, q = authors_forward(params, batch["obs"], spec, config.n_options)
+        dist, log_option_policy, switch, q = authors_forward(params, batch["obs"], spec, config.n_options, config.activation)
         option = batch["option"]
         logp = _pick(nn.log_prob(params["head"], dist, batch["action"], spec), option)
         adv = normalize(batch["adv"])

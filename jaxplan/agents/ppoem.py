@@ -66,11 +66,11 @@ class PPOEM(OptionBeliefAgent):
         return {"obs": traj.obs, "action": traj.action, "p": rec["p"], "q": q, "adv": delta, "ret": ret}
 
     def loss(self, params, batch, config, spec, clip):
-        p, _, _, dist = joint_option_policy(params, batch["obs"], batch["action"], spec, config.n_options)
+        p, _, _, dist = joint_option_policy(params, batch["obs"], batch["action"], spec, config.n_options, config.activation)
         ratio = p / batch["p"]
         surrogate = ppo_clip_objective(ratio, normalize(batch["adv"]), clip)
         policy_loss = -jnp.mean(jnp.sum(batch["q"] * surrogate, axis=(-2, -1)))
-        values = option_values(params, batch["obs"])
+        values = option_values(params, batch["obs"], config.activation)
         weight = batch["q"].sum(axis=-1)
         value_loss = jnp.mean(jnp.sum(weight * (batch["ret"] - values) ** 2, axis=-1))
         ent = nn.entropy(params["head"], dist, spec).mean()

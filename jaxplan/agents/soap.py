@@ -11,7 +11,7 @@ Training needs no sequences: per-option GAE and the generalised option advantage
 are computed once per rollout by reverse scans, then every minibatch is single steps.
 
 Networks (shared with PPOEM, ``option_networks_init``): policy, value and transition
-MLPs (2 x 64 tanh); policy head Linear(64 -> O A) (gain 0.01), value head
+MLPs (``config.hidden``, ``config.activation``; 2 x 64 tanh by default); policy head Linear(64 -> O A) (gain 0.01), value head
 Linear(64 -> O) (gain 1); the transition T(z'|z, s, a) mixes [latent, embed(a)] in a
 2-layer feature mixer (128, tanh), M = Linear(-> O O) softmaxed over z',
 sw = sigmoid(Linear(-> 1) - 1), T = (1 - sw) I + sw softmax(M), T = (1 - 1e-8) T + 1e-8 / O.
@@ -37,32 +37,35 @@ def option_networks_init(key: jax.Array, obs_dim: int, spec: ActionSpec, config:
     O, width, mix = config.n_options, config.hidden[-1], config.mixer_dim
     ks = jax.random.split(key, 9)
     mixer_in = width + spec.embed_dim
+    gain = lambda g: nn.layer_gain(config, g)  # noqa: E731
     return {
-        "pi": nn.mlp_init(ks[0], obs_dim, config.hidden),
-        "vf": nn.mlp_init(ks[1], obs_dim, config.hidden),
-        "trans": nn.mlp_init(ks[2], obs_dim, config.hidden),
-        "head": nn.head_init(ks[3], width, spec, O, gain=0.01),
-        "value": nn.dense_init(ks[4], width, O, gain=1.0),
-        "mix0": nn.dense_init(ks[5], mixer_in, mix, gain=1.0),
-        "mix1": nn.dense_init(ks[6], mixer_in + mix, mix, gain=1.0),
-        "matrix": nn.dense_init(ks[7], mixer_in + mix, O * O, gain=1.0),
-        "switch": nn.dense_init(ks[8], mixer_in + mix, 1, gain=1.0),
+        "pi": nn.torso_init(ks[0], obs_dim, config),
+        "vf": nn.torso_init(ks[1], obs_dim, config),
+        "trans": nn.torso_init(ks[2], obs_dim, config),
+        "head": nn.head_init(ks[3], width, spec, O, gain=gain(0.01), log_std_init=config.log_std_init),
+        "value": nn.dense_init(ks[4], width, O, gain=gain(1.0)),
+        "mix0": nn.dense_init(ks[5], mixer_in, mix, gain=gain(1.0)),
+        "mix1": nn.dense_init(ks[6], mixer_in + mix, mix, gain=gain(1.0)),
+        "matrix": nn.dense_init(ks[7], mixer_in + mix, O * O, gain=gain(1.0)),
+        "switch": nn.dense_init(ks[8], mixer_in + mix, 1, gain=gain(1.0)),
     }
 
 
-def option_values(params: Params, obs: jax.Array) -> jax.Array:
+def option_values(params: Params, obs: jax.Array, activation: str = "tanh") -> jax.Array:
     """V(s, z) for every option: (..., O)."""
-    return nn.dense(params["value"], nn.mlp(params["vf"], obs))
+    return nn.dense(params["value"], nn.mlp(params["vf"], obs, activation))
 
 
-def option_policies(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int) -> jax.Array:
+def option_policies(params: Params, obs: jax.Array, spec: ActionSpec, n_options: int, activation: str = "tanh") -> jax.Array:
     """Per-option action distribution parameters: (..., O, n)."""
-    return nn.head_apply(params["head"], nn.mlp(params["pi"], obs), spec, n_options)
+    return nn.head_apply(params["head"], nn.mlp(params["pi"], obs, activation), spec, n_options)
 
 
-def option_transition(params: Params, obs: jax.Array, action_embedding: jax.Array, n_options: int) -> jax.Array:
-    """T(z' | z, s, a): (..., O, O), rows (z) sum to one."""
-    x = jnp.concatenate([nn.mlp(params["trans"], obs), action_embedding], axis=-1)
+def option_transition(params: Params, obs: jax.Array, action_embedding: jax.Array, n_options: int,
+                      activation: str = "tanh") -> jax.Array:
+    """T(z' | z, s, a): (..., O, O), rows (z) sum to one. The feature mixer is tanh whatever
+    the MLPs' ``activation``."""
+    x = jnp.concatenate([nn.mlp(params["trans"], obs, activation), action_embedding], axis=-1)
     h = jnp.tanh(nn.dense(params["mix0"], x))
     h = jnp.tanh(nn.dense(params["mix1"], jnp.concatenate([x, h], axis=-1)))
     features = jnp.concatenate([x, h], axis=-1)
@@ -72,11 +75,12 @@ def option_transition(params: Params, obs: jax.Array, action_embedding: jax.Arra
     return (1.0 - TRANSITION_EPS) * transition + TRANSITION_EPS / n_options
 
 
-def joint_option_policy(params: Params, obs: jax.Array, action: jax.Array, spec: ActionSpec, n_options: int):
+def joint_option_policy(params: Params, obs: jax.Array, action: jax.Array, spec: ActionSpec, n_options: int,
+                        activation: str = "tanh"):
     """(p_ij, pi(a|s,i), T, per-option action dists) for the taken action."""
-    dist = option_policies(params, obs, spec, n_options)
+    dist = option_policies(params, obs, spec, n_options, activation)
     action_prob = jnp.exp(nn.log_prob(params["head"], dist, action, spec))
-    transition = option_transition(params, obs, spec.embed(action), n_options)
+    transition = option_transition(params, obs, spec.embed(action), n_options, activation)
     return action_prob[..., :, None] * transition, action_prob, transition, dist
 
 
@@ -180,7 +184,7 @@ class OptionBeliefAgent(Algorithm):
 
     def act(self, params, memory, obs, key, config, spec, greedy):
         O, zeta = config.n_options, memory
-        dist = option_policies(params, obs, spec, O)
+        dist = option_policies(params, obs, spec, O, config.activation)
         if spec.discrete:  # sample from the mixture sum_z zeta(z) pi(.|s, z)
             mixture = jnp.log(jnp.einsum("z,za->a", zeta, jax.nn.softmax(dist, axis=-1)))
             action = (jnp.argmax(mixture) if greedy else jax.random.categorical(key, mixture)).astype(jnp.int32)
@@ -189,13 +193,13 @@ class OptionBeliefAgent(Algorithm):
             option = jnp.argmax(zeta) if greedy else jax.random.categorical(k_option, jnp.log(zeta))
             action = nn.mode_head(dist, option, spec) if greedy else nn.sample_head(k_action, params["head"], dist, option, spec)
         action_prob = jnp.exp(nn.log_prob(params["head"], dist, action, spec))
-        transition = option_transition(params, obs, spec.embed(action), O)
+        transition = option_transition(params, obs, spec.embed(action), O, config.activation)
         p, alpha, zeta_next = option_forward(zeta, action_prob, transition)
-        record = {"value": option_values(params, obs), "zeta": zeta, "p": p, "alpha": alpha, "transition": transition}
+        record = {"value": option_values(params, obs, config.activation), "zeta": zeta, "p": p, "alpha": alpha, "transition": transition}
         return action, zeta_next, record
 
     def value(self, params, memory, obs, config, spec):
-        return option_values(params, obs)
+        return option_values(params, obs, config.activation)
 
 
 class SOAP(OptionBeliefAgent):
@@ -210,9 +214,9 @@ class SOAP(OptionBeliefAgent):
                 "p": rec["p"], "goa": goa, "ret": ret}
 
     def loss(self, params, batch, config, spec, clip):
-        p, _, _, dist = joint_option_policy(params, batch["obs"], batch["action"], spec, config.n_options)
+        p, _, _, dist = joint_option_policy(params, batch["obs"], batch["action"], spec, config.n_options, config.activation)
         policy_loss = soap_policy_loss(p, batch["p"], batch["zeta"], batch["alpha"], normalize(batch["goa"]), clip)
-        values = option_values(params, batch["obs"])
+        values = option_values(params, batch["obs"], config.activation)
         value_loss = jnp.mean(jnp.sum(batch["zeta"] * (batch["ret"] - values) ** 2, axis=-1))
         ent = nn.entropy(params["head"], dist, spec).mean()
         loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * ent

@@ -102,10 +102,13 @@ def mujoco_backend(backend: Any) -> str:
 def resume_options(cfg: Configuration) -> dict[str, Any]:
     """What a configuration runs with (the runner's resume key): the preset options, with a
     MuJoCo setting's backend resolved when the preset names none, so that a sweep resumed
-    on another kind of machine does not reuse configurations the other engine ran."""
+    on another kind of machine does not reuse configurations the other engine ran, and the
+    whole training config, so that one resumed after a change of the setting's
+    hyperparameters (``setting_config``) is run again rather than kept."""
     options = dict(cfg.options)
     if cfg.setting in MUJOCO_TASKS and "backend" not in options:
         options["backend"] = mujoco_backend(None)
+    options["training"] = dataclasses.asdict(config_of(cfg))
     return options
 
 
