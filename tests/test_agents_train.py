@@ -185,15 +185,17 @@ def _tanh_is_not_called(x):
 
 @pytest.mark.parametrize("algorithm,variant", ACTIVATION_AGENTS)
 def test_every_agent_runs_its_mlps_with_the_configured_activation(algorithm, variant, monkeypatch):
-    """A training whose config says relu runs, acting, valuing and in the loss, without
-    one call of tanh through an MLP; the same training with tanh does call it."""
+    """A training whose config says relu traces, acting, valuing and in the loss, without
+    one call of tanh through an MLP; the same training with tanh does call it. Tracing
+    (``jax.eval_shape``) runs every Python call of the network, so it decides this without
+    compiling the training."""
     monkeypatch.setitem(nn.ACTIVATIONS, "tanh", _tanh_is_not_called)
     config = TrainConfig(algorithm=algorithm, variant=variant, env="PointTarget-test", total_steps=64, n_steps=32,
                          batch_size=32, n_epochs=1, hidden=(8, 8), activation="relu", eval_envs=2)
-    out = jax.jit(make_train(config))(jax.random.key(0))
-    assert np.isfinite(float(out["final_value_loss"]))
+    out = jax.eval_shape(make_train(config), jax.random.key(0))
+    assert out["final_value_loss"].shape == ()
     with pytest.raises(AssertionError, match="ran tanh"):
-        jax.jit(make_train(config.replace(activation="tanh")))(jax.random.key(0))
+        jax.eval_shape(make_train(config.replace(activation="tanh")), jax.random.key(0))
 
 
 def _dense_layers(tree, path=""):
