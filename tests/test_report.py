@@ -207,5 +207,13 @@ def test_a_table_describes_its_preset_as_run_once_the_suite_file_has_changed():
     # the same configurations run with other options than the suite file's now
     check = suite.presets["lstm-check"]
     assert preset_lines(same, suite, "lstm-check", dict(check.options))[0].endswith(f"{check.description}.")
-    other = {**check.options, "total_steps": 1}
-    assert "as this run ran it: ppo-lstm on reacher" in preset_lines(same, suite, "lstm-check", other)[0]
+    other = {**check.options, "total_steps": 1, "not_in_the_preset": [1, 2]}
+    line = preset_lines(same, suite, "lstm-check", other)[0]
+    assert "as this run ran it: ppo-lstm on reacher" in line
+    # each option that differs, with the preset's value; the options that agree are not listed
+    assert f"total_steps = 1 (the preset: {check.options['total_steps']})" in line
+    assert "not_in_the_preset = [1, 2] (the preset: unset)" in line
+    assert all(f"{k} =" not in line for k in check.options if k != "total_steps")
+    first = next(iter(check.options))  # an option the preset has and the run did not record
+    without = {k: v for k, v in check.options.items() if k != first}
+    assert f"{first} = unset (the preset: " in preset_lines(same, suite, "lstm-check", without)[0]

@@ -106,20 +106,39 @@ def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str,
                  ran_options: Mapping[str, Any] | None = None) -> list[str]:
     """The table's line on its preset: the suite file's description while the preset still
     runs the records' configurations with the options the run used (``ran_options``, from
-    its provenance; not compared when None); once it has changed, what the records
-    themselves say was run (a table describes its run, not the preset's later form)."""
+    its provenance; not compared when None); otherwise what the records themselves say was
+    run, and each option whose value differs from the suite file's preset (set on the
+    command line, or changed in the file since): a table describes its run, not the preset."""
     p = suite.presets.get(preset)
     ran = sorted({(r["algorithm"], r["setting"], r["variant"]) for r in records})
-    same_options = ran_options is None or (p is not None and _plain(dict(ran_options)) == _plain(dict(p.options)))
-    if p is not None and p.description and ran == sorted(set(p.configurations)) and same_options:
+    differing = {} if ran_options is None or p is None else _differing_options(ran_options, p.options)
+    if p is not None and p.description and ran == sorted(set(p.configurations)) and not differing:
         return [f"Preset `{preset}`: {p.description}.", ""]
     if p is None:
         return []
     seeds = sorted({int(r["seed"]) for r in records})
     names = lambda i: ", ".join(dict.fromkeys(c[i] for c in ran))
-    return [f"Preset `{preset}` as this run ran it: {names(0)} on {names(1)} ({names(2)}), seeds "
-            f"{', '.join(map(str, seeds))}; the suite file's `{preset}` preset has changed since, and "
-            "results.json holds the options this run used.", ""]
+    what = f"Preset `{preset}` as this run ran it: {names(0)} on {names(1)} ({names(2)}), seeds {', '.join(map(str, seeds))}"
+    if differing:
+        shown = lambda x: "unset" if x is _UNSET else json.dumps(x)
+        options = "; ".join(f"{k} = {shown(v)} (the preset: {shown(w)})" for k, (v, w) in differing.items())
+        return [f"{what}; options that differ from the suite file's `{preset}` preset: {options}. "
+                "results.json holds every option this run used.", ""]
+    return [f"{what}; the suite file's `{preset}` preset runs other configurations, and results.json "
+            "holds the options this run used.", ""]
+
+
+_UNSET = object()
+
+
+def _differing_options(ran: Mapping[str, Any], preset: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """{option: (the run's value, the preset's value; _UNSET where one has none)} for each
+    option where the two differ: the run's options in their order, then those only the
+    preset now has."""
+    ran, preset = _plain(dict(ran)), _plain(dict(preset))
+    keys = [*ran, *(k for k in preset if k not in ran)]
+    pairs = {k: (ran.get(k, _UNSET), preset.get(k, _UNSET)) for k in keys}
+    return {k: (v, w) for k, (v, w) in pairs.items() if v != w}
 
 
 def generic_table(records: list[dict[str, Any]], suite: Any, preset: str,
