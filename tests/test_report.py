@@ -217,3 +217,17 @@ def test_a_table_describes_its_preset_as_run_once_the_suite_file_has_changed():
     first = next(iter(check.options))  # an option the preset has and the run did not record
     without = {k: v for k, v in check.options.items() if k != first}
     assert f"{first} = unset (the preset: " in preset_lines(same, suite, "lstm-check", without)[0]
+
+
+def test_a_preset_without_a_description_is_described_by_its_run_alone(suite_file):
+    from jaxplan.runner.report import preset_lines
+    from jaxplan.runner.suites import load_suite
+
+    suite = load_suite(str(suite_file))
+    smoke = suite.presets["smoke"]
+    assert not smoke.description
+    records = [{"algorithm": a, "setting": s, "variant": v, "seed": i} for a, s, v in smoke.configurations
+               for i in smoke.seeds]
+    line = preset_lines(records, suite, "smoke", dict(smoke.options))[0]
+    assert line.startswith("Preset `smoke` as this run ran it:") and "other configurations" not in line
+    assert "other configurations" in preset_lines(records[:1], suite, "smoke", dict(smoke.options))[0]

@@ -124,8 +124,10 @@ def preset_lines(records: Sequence[Mapping[str, Any]], suite: Any, preset: str,
         options = "; ".join(f"{k} = {shown(v)} (the preset: {shown(w)})" for k, (v, w) in differing.items())
         return [f"{what}; options that differ from the suite file's `{preset}` preset: {options}. "
                 "results.json holds every option this run used.", ""]
-    return [f"{what}; the suite file's `{preset}` preset runs other configurations, and results.json "
-            "holds the options this run used.", ""]
+    if ran != sorted(set(p.configurations)):
+        return [f"{what}; the suite file's `{preset}` preset runs other configurations, and results.json "
+                "holds the options this run used.", ""]
+    return [f"{what}.", ""]  # the preset as it stands, which has no description
 
 
 _UNSET = object()
