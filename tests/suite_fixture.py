@@ -55,4 +55,6 @@ def run_configuration(cfg, ctx):
     run = ctx.run_seeds(make_train(cfg.algorithm, cfg.setting, steps), cfg.seeds, seed_batch=cfg.seed_batch)
     metrics = [{"loss": float(run.outputs["loss"][i]), "first_loss": float(run.outputs["first_loss"][i])}
                for i in range(len(cfg.seeds))]
+    if cfg.label == os.environ.get("JAXPLAN_TEST_NAN_AT"):  # a diverged first seed
+        metrics[0]["loss"] = float("nan")
     return ConfigurationResult(metrics, run.compile_seconds, run.run_seconds, extras={"steps": steps})

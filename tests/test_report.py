@@ -231,3 +231,25 @@ def test_a_preset_without_a_description_is_described_by_its_run_alone(suite_file
     line = preset_lines(records, suite, "smoke", dict(smoke.options))[0]
     assert line.startswith("Preset `smoke` as this run ran it:") and "other configurations" not in line
     assert "other configurations" in preset_lines(records[:1], suite, "smoke", dict(smoke.options))[0]
+
+
+def test_a_diverged_seed_is_counted_in_its_row_not_averaged_silently(tmp_path):
+    """A seed whose metric ended NaN (null in results.json) is named in its row's seeds cell,
+    with a note under the table; the row's statistics are the finite seeds'."""
+    returns = {"ppo": [400.0, 410.0, 420.0], "soap": [480.0, None, 500.0]}
+    (tmp_path / "results.json").write_text(json.dumps({"suite": "soap-classic", "preset": "cpu", "records": [
+        {"algorithm": a, "setting": "cartpole", "variant": "default", "seed": s, "metrics": {"return": v}}
+        for a, vs in returns.items() for s, v in enumerate(vs)]}))
+    report.report(tmp_path)
+    table = (tmp_path / "table.md").read_text()
+    assert "| cartpole | soap | default | 3 (1 not finite) | 490.0 |" in table
+    assert "| cartpole | ppo | default | 3 | 410.0 |" in table
+    assert "counts k seeds whose return ended NaN or infinite" in table
+
+
+def test_a_table_without_diverged_seeds_has_no_note_on_them(tmp_path):
+    (tmp_path / "results.json").write_text(json.dumps({"suite": "soap-classic", "preset": "cpu", "records": [
+        {"algorithm": "ppo", "setting": "cartpole", "variant": "default", "seed": s, "metrics": {"return": 1.0 + s}}
+        for s in range(2)]}))
+    report.report(tmp_path)
+    assert "not finite" not in (tmp_path / "table.md").read_text()

@@ -52,6 +52,18 @@ def test_results_files_have_schema_and_provenance(suite_file, tmp_path):
     assert not list(d.glob(".partial*")) and not list(d.glob("*.tmp"))
 
 
+def test_a_diverged_seed_is_warned_of_stored_as_null_and_marked_in_the_table(suite_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXPLAN_TEST_NAN_AT", "sgd/easy/a")
+    lines: list[str] = []
+    d = run_suite(load_suite_file(suite_file), "smoke", tmp_path / "out", log=lines.append)
+    assert any("warning: loss is not finite (NaN or infinite) for seed 0" in x for x in lines), lines
+    doc = json.loads((d / "results.json").read_text())
+    losses = [r["metrics"]["loss"] for r in doc["records"] if r["algorithm"] == "sgd" and r["setting"] == "easy"]
+    assert losses[0] is None and isinstance(losses[1], float)
+    table = (d / "table.md").read_text()
+    assert "| easy | sgd | a | 2 (1 not finite) |" in table and "| hard | sgd | a | 2 |" in table
+
+
 def test_preset_subfolder_keeps_presets_apart(tmp_path):
     """A preset with ``subfolder`` writes OUT/SUITE/SUBFOLDER and leaves the other presets' files."""
     smoke_preset = fixture_suite_text().split("[presets.smoke]")[1]

@@ -8,6 +8,7 @@ a hidden partial file and the next run of the same suite, preset and seeds resum
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -76,6 +77,16 @@ def _check_result(cfg: Configuration, result: Any) -> ConfigurationResult:
     if len(result.metrics) != len(cfg.seeds):
         raise TypeError(f"{cfg.label}: {len(result.metrics)} metric dicts for {len(cfg.seeds)} seeds")
     return result
+
+
+def _not_finite(cfg: Configuration, metrics: Sequence[Mapping[str, float]]) -> dict[str, list[int]]:
+    """metric -> the seeds of ``cfg`` whose value of it is NaN or infinite."""
+    out: dict[str, list[int]] = {}
+    for seed, m in zip(cfg.seeds, metrics):
+        for name, v in m.items():
+            if isinstance(v, (int, float)) and not math.isfinite(v):
+                out.setdefault(name, []).append(int(seed))
+    return out
 
 
 def _short(metrics: Sequence[Mapping[str, float]]) -> str:
@@ -190,6 +201,9 @@ def run_suite(
             partial.add(cfg.label, entry)
             log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
                 + _short(result.metrics))
+            for name, seeds in _not_finite(cfg, result.metrics).items():
+                log(f"    warning: {name} is not finite (NaN or infinite) for seed{'s' if len(seeds) > 1 else ''} "
+                    f"{', '.join(map(str, seeds))}: a diverged run, kept as null and left out of the table's statistics")
 
     records: list[dict[str, Any]] = []
     extras: dict[str, Any] = {}

@@ -71,6 +71,18 @@ def values(rs: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
     return [float(v) for r in rs if (v := r["metrics"].get(metric)) is not None and math.isfinite(float(v))]
 
 
+def not_finite(rs: Sequence[Mapping[str, Any]], metric: str) -> int:
+    """How many of ``rs`` have ``metric`` but not a finite value (results.json stores a NaN or
+    an infinity as null): seeds that diverged, which ``values`` leaves out."""
+    return sum(1 for r in rs if metric in r["metrics"]
+               and ((v := r["metrics"][metric]) is None or not math.isfinite(float(v))))
+
+
+NOT_FINITE_NOTE = ("A seeds cell \"n (k not finite)\" counts k seeds whose {metric} ended NaN or infinite (a "
+                   "diverged run, null in results.json): the row's {metric} statistics are over the other "
+                   "n - k seeds.")
+
+
 def groups(records: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str, str], list[Mapping[str, Any]]]:
     """(setting, algorithm, variant) -> records, in record order."""
     out: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
@@ -175,10 +187,13 @@ def generic_table(records: list[dict[str, Any]], suite: Any, preset: str,
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
     ]
+    diverged = False
     for (setting, algorithm, variant), rs in groups(records).items():
         vals = values(rs, metric) if metric else []
         spread = len(rs) > 1  # a std over one seed says nothing
-        row = [setting, algorithm, variant, str(len(rs))]
+        lost = not_finite(rs, metric) if metric else 0
+        diverged = diverged or lost > 0
+        row = [setting, algorithm, variant, str(len(rs)) + (f" ({lost} not finite)" if lost else "")]
         if with_intervals:
             m, lo, hi = stats.interval([vals])
             q = stats.iqm(vals) if vals else math.nan
@@ -193,6 +208,8 @@ def generic_table(records: list[dict[str, Any]], suite: Any, preset: str,
             mo, so = res.mean_std([r["metrics"].get(n) for r in rs])
             row.append(res.fmt(mo, 3) + (f" +- {res.fmt(so, 3)}" if spread else ""))
         lines.append("| " + " | ".join(row) + " |")
+    if diverged:
+        lines += ["", NOT_FINITE_NOTE.format(metric=metric)]
     text = "\n".join(lines) + "\n"
     if with_intervals and metric:
         text += improvement_section(records, suite, metric)
