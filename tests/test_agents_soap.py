@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from jaxplan.agents.ppoem import conditional_posterior, option_backward, option_posteriors
+from jaxplan.agents.ppoem import (
+    conditional_posterior,
+    joint_log_prob,
+    option_backward,
+    option_posteriors,
+    posterior_clip_objective,
+)
 from jaxplan.agents.soap import (
     generalised_option_advantage,
     option_forward,
@@ -249,3 +255,69 @@ def test_ppoem_rollout_cut_gives_forward_only_posterior():
     np.testing.assert_allclose(q[-1], zeta[-1][:, None] * p[-1] / alpha[-1], rtol=1e-6)
     # by hand: beta_1 = p_1 1 / alpha_1 = (.25, .5) * 3 = (.75, 1.5)
     np.testing.assert_allclose(beta_next[0], [0.75, 1.5], rtol=1e-5)
+
+
+def _posterior_objective_inputs(log_pi_old, log_pi_new, seed=0):
+    """One step's PPOEM objective inputs, 3 options, from per-option log pi(a|s,i): the
+    quotient form's r = p / p_old and q = zeta p_old beta / alpha, and the log form's."""
+    rng = np.random.default_rng(seed)
+    O = len(log_pi_old)
+    zeta, beta = rng.dirichlet(np.ones(O)), rng.random(O) + 0.5
+    trans_old, trans_new = rng.dirichlet(np.ones(O), size=O), rng.dirichlet(np.ones(O), size=O)
+    log_p_old = np.asarray(log_pi_old)[:, None] + np.log(trans_old)
+    log_p_new = np.asarray(log_pi_new)[:, None] + np.log(trans_new)
+    p_old = np.exp(log_p_old)  # float64: no underflow at these log-probs
+    alpha = float((zeta[:, None] * p_old).sum())
+    q = zeta[:, None] * p_old * beta[None, :] / alpha
+    log_weight = np.log(zeta)[:, None] + np.log(beta)[None, :] - np.log(alpha)
+    adv = rng.standard_normal((O, O))
+    return log_p_old, log_p_new, q, log_weight, adv
+
+
+def _quotient_objective(log_p, log_p_old, q, adv, clip):
+    """PPOEM's objective as written: sum_ij q_ij min(r A, clip(r, 1 - eps, 1 + eps) A)."""
+    ratio = jnp.exp(log_p) / jnp.exp(log_p_old)
+    return jnp.sum(q * jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip, 1 + clip) * adv))
+
+
+@pytest.mark.parametrize("shift", [-0.5, -0.1, 0.0, 0.05, 0.3])
+def test_ppoem_objective_equals_the_quotient_form_with_its_gradient(shift):
+    """Where no density underflows, the log-space objective and its gradient in log p are
+    the quotient form's, inside and outside the clip range."""
+    log_p_old, _, q, log_weight, adv = _posterior_objective_inputs([-3.0, -7.0, -12.0], [0, 0, 0], seed=1)
+    rng = np.random.default_rng(2)
+    log_p = log_p_old + shift + 0.05 * rng.standard_normal(log_p_old.shape)
+    args = [jnp.asarray(x, jnp.float32) for x in (log_p_old, q, log_weight, adv)]
+    new = lambda lp: posterior_clip_objective(lp, args[0], args[1], args[2], args[3], 0.2)  # noqa: E731
+    old = lambda lp: _quotient_objective(lp, args[0], args[1], args[3], 0.2)  # noqa: E731
+    lp = jnp.asarray(log_p, jnp.float32)
+    np.testing.assert_allclose(new(lp), old(lp), rtol=1e-5)
+    np.testing.assert_allclose(jax.grad(new)(lp), jax.grad(old)(lp), rtol=1e-4, atol=1e-8)
+
+
+def test_ppoem_objective_is_finite_where_an_option_density_underflows():
+    """An 8-dimensional Gaussian action far from two options' means: log pi = -120 and -300
+    there, so p_old = 0 in float32 and the quotient form is 0 / 0 (NaN loss at zero weight);
+    the log form's value and gradient stay finite, and the options that hold the action
+    (log pi = -9) keep the quotient form's value and gradient."""
+    log_pi_old, log_pi_new = [-9.0, -120.0, -300.0], [-8.9, -110.0, -310.0]
+    log_p_old, log_p_new, q, log_weight, adv = _posterior_objective_inputs(log_pi_old, log_pi_new, seed=3)
+    f32 = [jnp.asarray(x, jnp.float32) for x in (log_p_new, log_p_old, q, log_weight, adv)]
+    assert np.all(np.exp(f32[1][1:]) == 0.0)  # the regime: p_old underflows
+    assert np.isnan(_quotient_objective(f32[0], f32[1], f32[2], f32[4], 0.2))
+
+    new = lambda lp: posterior_clip_objective(lp, f32[1], f32[2], f32[3], f32[4], 0.2)  # noqa: E731
+    value, grad = jax.value_and_grad(new)(f32[0])
+    assert np.isfinite(value) and np.all(np.isfinite(grad))
+    # option 0's rows carry all the weight; the quotient form restricted to them agrees
+    held = lambda lp: _quotient_objective(lp[:1], f32[1][:1], f32[2][:1], f32[4][:1], 0.2)  # noqa: E731
+    np.testing.assert_allclose(value, held(f32[0]), rtol=1e-5)
+    np.testing.assert_allclose(grad[:1], jax.grad(held)(f32[0])[:1], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grad[1:], 0.0, atol=1e-30)
+
+
+def test_ppoem_joint_log_prob_is_the_log_of_the_joint_policy():
+    rng = np.random.default_rng(4)
+    log_pi, trans = rng.normal(-5, 2, size=(2, 3)), rng.dirichlet(np.ones(3), size=(2, 3))
+    np.testing.assert_allclose(np.exp(joint_log_prob(jnp.asarray(log_pi), jnp.asarray(trans))),
+                               np.exp(log_pi)[..., :, None] * trans, rtol=1e-5)

@@ -77,11 +77,11 @@ def option_transition(params: Params, obs: jax.Array, action_embedding: jax.Arra
 
 def joint_option_policy(params: Params, obs: jax.Array, action: jax.Array, spec: ActionSpec, n_options: int,
                         activation: str = "tanh"):
-    """(p_ij, pi(a|s,i), T, per-option action dists) for the taken action."""
+    """(p_ij, log pi(a|s,i), T, per-option action dists) for the taken action."""
     dist = option_policies(params, obs, spec, n_options, activation)
-    action_prob = jnp.exp(nn.log_prob(params["head"], dist, action, spec))
+    log_action_prob = nn.log_prob(params["head"], dist, action, spec)
     transition = option_transition(params, obs, spec.embed(action), n_options, activation)
-    return action_prob[..., :, None] * transition, action_prob, transition, dist
+    return jnp.exp(log_action_prob)[..., :, None] * transition, log_action_prob, transition, dist
 
 
 # --- the recursions (module-level, tested on their own) ----------------------------------
@@ -192,10 +192,11 @@ class OptionBeliefAgent(Algorithm):
             k_option, k_action = jax.random.split(key)
             option = jnp.argmax(zeta) if greedy else jax.random.categorical(k_option, jnp.log(zeta))
             action = nn.mode_head(dist, option, spec) if greedy else nn.sample_head(k_action, params["head"], dist, option, spec)
-        action_prob = jnp.exp(nn.log_prob(params["head"], dist, action, spec))
+        log_action_prob = nn.log_prob(params["head"], dist, action, spec)
         transition = option_transition(params, obs, spec.embed(action), O, config.activation)
-        p, alpha, zeta_next = option_forward(zeta, action_prob, transition)
-        record = {"value": option_values(params, obs, config.activation), "zeta": zeta, "p": p, "alpha": alpha, "transition": transition}
+        p, alpha, zeta_next = option_forward(zeta, jnp.exp(log_action_prob), transition)
+        record = {"value": option_values(params, obs, config.activation), "zeta": zeta, "p": p, "alpha": alpha,
+                  "transition": transition, "log_action_prob": log_action_prob}
         return action, zeta_next, record
 
     def value(self, params, memory, obs, config, spec):
