@@ -169,9 +169,14 @@ def _load_mujoco() -> bool:
         {MUJOCO_STEP_TARGET: "JaxplanMujocoStep", MUJOCO_INIT_TARGET: "JaxplanMujocoInit"})
 
 
+def turned_on() -> bool:
+    """False where ``JAXPLAN_NATIVE=0`` turns every native form off (``turned_off``)."""
+    return os.environ.get("JAXPLAN_NATIVE", "1") != "0"
+
+
 def mujoco_enabled() -> bool:
     """Whether traced code steps C MuJoCo through the FFI target on CPU (built, not turned off)."""
-    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load_mujoco()
+    return turned_on() and _load_mujoco()
 
 
 MAX_ACTIONS, MAX_OFFSETS = 64, 49  # kMaxActions, kMaxOffsets in calvin_reverse.cc
@@ -193,7 +198,7 @@ def supports_3d(num_actions: int, orientations: int, kernel: tuple[int, int]) ->
 
 def enabled() -> bool:
     """Whether traced code takes the native path on CPU (library built, not turned off)."""
-    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _load()
+    return turned_on() and _load()
 
 
 @contextmanager

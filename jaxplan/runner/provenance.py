@@ -95,7 +95,7 @@ def native_kernels() -> bool:
 def native_mujoco_step() -> bool:
     from jaxplan.kernels import _native
 
-    return os.environ.get("JAXPLAN_NATIVE", "1") != "0" and _native.mujoco_library_current()
+    return _native.turned_on() and _native.mujoco_library_current()
 
 
 def now() -> str:
