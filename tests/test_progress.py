@@ -41,3 +41,16 @@ def test_without_a_sink_the_program_has_no_callback():
     assert "debug_callback" not in str(jax.make_jaxpr(make_train(config))(key))
     with progress.reporting(lambda _: None, 1):
         assert "debug_callback" in str(jax.make_jaxpr(make_train(config))(key))
+
+
+def test_a_seed_that_went_nan_is_said_in_the_line_and_left_out_of_its_mean():
+    lines: list[str] = []
+    with progress.reporting(lines.append, 3):
+        sink = progress._SINK.get()
+        for value in (1.0, float("nan"), 3.0):
+            sink(np.asarray(4), np.asarray(value), total=10, steps_per_update=8, name="training return")
+        for value in (float("nan"),) * 3:
+            sink(np.asarray(9), np.asarray(value), total=10, steps_per_update=8, name="training return")
+    assert lines[0].startswith("update 5/10 (40 of 80 steps, 50%): training return 2 (mean of 2); "
+                               "1 of 3 seeds not finite (diverged), "), lines[0]
+    assert "training return not finite; 3 of 3 seeds not finite (diverged)" in lines[1]

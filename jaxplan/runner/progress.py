@@ -10,7 +10,8 @@ feeds back into the computation, so a run's numbers are the same with and withou
 Under ``vmap`` JAX runs a debug callback once per lane of the mapped axis, each with that
 lane's values, so the sink gathers ``width`` values (the program's seeds) of an update
 before it writes one line: the update, the environment steps so far and the mean over the
-seeds of the value reported (the agents' running mean training return).
+seeds of the value reported (the agents' running mean training return), over the finite
+ones, with how many are not (a seed that diverged).
 """
 
 from __future__ import annotations
@@ -45,8 +46,12 @@ class _Gather:
             return
         del self.pending[i]
         done = i + 1
+        finite = [v for v in values if np.isfinite(v)]
+        value_text = f"{np.mean(finite):.4g} (mean of {len(finite)})" if finite else "not finite"
+        if len(finite) < self.width:  # a diverged seed, said at once rather than after the run
+            value_text += f"; {self.width - len(finite)} of {self.width} seeds not finite (diverged)"
         self.write(f"update {done}/{total} ({done * steps_per_update:,} of {total * steps_per_update:,} steps, "
-                   f"{100 * done // total}%): {name} {np.mean(values):.4g} (mean of {self.width}), "
+                   f"{100 * done // total}%): {name} {value_text}, "
                    f"{time.perf_counter() - self.start:.0f} s since the program started compiling")
 
 
