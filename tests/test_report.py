@@ -234,16 +234,18 @@ def test_a_preset_without_a_description_is_described_by_its_run_alone(suite_file
 
 
 def test_a_diverged_seed_is_counted_in_its_row_not_averaged_silently(tmp_path):
-    """A seed whose metric ended NaN (null in results.json) is named in its row's seeds cell,
-    with a note under the table; the row's statistics are the finite seeds'."""
-    returns = {"ppo": [400.0, 410.0, 420.0], "soap": [480.0, None, 500.0]}
+    """A seed whose metric ended NaN (null in results.json, named in the record's not_finite) is
+    counted in its row's seeds cell, with a note under the table; the row's statistics are the
+    finite seeds'. A null that is not marked so (a metric that does not apply) is not counted."""
+    returns = {"ppo": [400.0, 410.0, None], "soap": [480.0, None, 500.0]}
     (tmp_path / "results.json").write_text(json.dumps({"suite": "soap-classic", "preset": "cpu", "records": [
-        {"algorithm": a, "setting": "cartpole", "variant": "default", "seed": s, "metrics": {"return": v}}
+        {"algorithm": a, "setting": "cartpole", "variant": "default", "seed": s, "metrics": {"return": v},
+         **({"not_finite": ["return"]} if v is None and a == "soap" else {})}
         for a, vs in returns.items() for s, v in enumerate(vs)]}))
     report.report(tmp_path)
     table = (tmp_path / "table.md").read_text()
     assert "| cartpole | soap | default | 3 (1 not finite) | 490.0 |" in table
-    assert "| cartpole | ppo | default | 3 | 410.0 |" in table
+    assert "| cartpole | ppo | default | 3 | 405.0 |" in table
     assert "counts k seeds whose return ended NaN or infinite" in table
 
 

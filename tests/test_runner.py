@@ -60,6 +60,8 @@ def test_a_diverged_seed_is_warned_of_stored_as_null_and_marked_in_the_table(sui
     doc = json.loads((d / "results.json").read_text())
     losses = [r["metrics"]["loss"] for r in doc["records"] if r["algorithm"] == "sgd" and r["setting"] == "easy"]
     assert losses[0] is None and isinstance(losses[1], float)
+    marked = {(r["algorithm"], r["setting"], r["seed"]): r["not_finite"] for r in doc["records"] if "not_finite" in r}
+    assert marked == {("sgd", "easy", 0): ["loss"]}
     table = (d / "table.md").read_text()
     assert "| easy | sgd | a | 2 (1 not finite) |" in table and "| hard | sgd | a | 2 |" in table
 

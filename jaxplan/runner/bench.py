@@ -198,10 +198,13 @@ def run_suite(
                 "key": keys[cfg.label],
                 "segment": this_segment,
             }
+            diverged = _not_finite(cfg, result.metrics)
+            if diverged:  # null in the file either way; this says which nulls were NaN, not "not measured"
+                entry["not_finite"] = diverged
             partial.add(cfg.label, entry)
             log(f"  ({i}/{n}) {cfg.label}: compile {result.compile_seconds:.1f}s, run {result.run_seconds:.1f}s; "
                 + _short(result.metrics))
-            for name, seeds in _not_finite(cfg, result.metrics).items():
+            for name, seeds in diverged.items():
                 log(f"    warning: {name} is not finite (NaN or infinite) for seed{'s' if len(seeds) > 1 else ''} "
                     f"{', '.join(map(str, seeds))}: a diverged run, kept as null and left out of the table's statistics")
 
@@ -215,11 +218,15 @@ def run_suite(
         if e.get("extras"):
             extras[cfg.label] = e["extras"]
         for seed, m in zip(cfg.seeds, e["metrics"]):
-            records.append({
+            record = {
                 "algorithm": cfg.algorithm, "setting": cfg.setting, "variant": cfg.variant,
                 "seed": int(seed), "metrics": m,
                 "compile_seconds": e["compile_seconds"], "run_seconds": e["run_seconds"],
-            })
+            }
+            diverged = [name for name, ss in e.get("not_finite", {}).items() if int(seed) in ss]
+            if diverged:
+                record["not_finite"] = diverged
+            records.append(record)
     prov.update({
         "finished": now(),
         "suite_file": str(suite.path.name),

@@ -72,10 +72,10 @@ def values(rs: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
 
 
 def not_finite(rs: Sequence[Mapping[str, Any]], metric: str) -> int:
-    """How many of ``rs`` have ``metric`` but not a finite value (results.json stores a NaN or
-    an infinity as null): seeds that diverged, which ``values`` leaves out."""
-    return sum(1 for r in rs if metric in r["metrics"]
-               and ((v := r["metrics"][metric]) is None or not math.isfinite(float(v))))
+    """How many of ``rs`` ended with ``metric`` NaN or infinite (their ``not_finite``; the
+    value itself is null in results.json, as where a metric does not apply): seeds that
+    diverged, which ``values`` leaves out."""
+    return sum(1 for r in rs if metric in r.get("not_finite", ()))
 
 
 NOT_FINITE_NOTE = ("A seeds cell \"n (k not finite)\" counts k seeds whose {metric} ended NaN or infinite (a "

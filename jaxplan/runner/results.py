@@ -5,7 +5,9 @@ results.json::
     {"suite", "preset", "provenance": {"git_commit", "versions", "device",
      "compile_seconds", "run_seconds", ...},
      "records": [{"algorithm", "setting", "variant", "seed", "metrics": {name: number},
-                  "compile_seconds", "run_seconds"}, ...],
+                  "compile_seconds", "run_seconds", "not_finite"?: [name]}, ...],
+     (a metric is null where it does not apply or where it ended NaN or infinite; the
+     record's "not_finite", present only then, names the latter: a diverged seed)
      "extras": {label: ...}}
 
 While a sweep runs, finished configurations are appended to a partial file
