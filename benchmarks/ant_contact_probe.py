@@ -19,11 +19,19 @@ import argparse
 
 import numpy as np
 
+from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.suite import training_config
 from jaxplan.agents.train import make_train
 from jaxplan.runner.seeds import run_seeds
 
 V3_LIKE = (("include_cfrc_ext_in_observation", False), ("contact_cost_weight", 0.0))
+
+
+def probe_config(algorithm: str, steps: int) -> TrainConfig:
+    """The soap-mujoco cpu preset's configuration of ``algorithm`` on Ant at ``steps``
+    steps, on Ant-v5 without the contact terms (``V3_LIKE``)."""
+    config = training_config(algorithm, "ant", {"eval_envs": 8, "total_steps": steps})
+    return config.replace(env_kwargs=tuple(config.env_kwargs) + V3_LIKE).validate()
 
 
 def main() -> None:
@@ -32,8 +40,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=1_000_000)
     args = ap.parse_args()
-    config = training_config(args.algorithm, "ant", {"eval_envs": 8, "total_steps": args.steps})
-    config = config.replace(env_kwargs=tuple(config.env_kwargs) + V3_LIKE).validate()
+    config = probe_config(args.algorithm, args.steps)
     print(f"{args.algorithm} on Ant-v5 {dict(config.env_kwargs)}: {config.n_updates} updates of "
           f"{config.rollout_size} steps, seeds 0-{args.seeds - 1}", flush=True)
     run = run_seeds(make_train(config), list(range(args.seeds)), report=lambda m: print("  " + m, flush=True))
