@@ -23,6 +23,7 @@ from jaxplan.agents.config import TrainConfig
 from jaxplan.agents.suite import training_config
 from jaxplan.agents.train import make_train
 from jaxplan.runner.seeds import run_seeds
+from jaxplan.runner.suites import load_suite
 
 V3_LIKE = (("include_cfrc_ext_in_observation", False), ("contact_cost_weight", 0.0))
 
@@ -30,7 +31,8 @@ V3_LIKE = (("include_cfrc_ext_in_observation", False), ("contact_cost_weight", 0
 def probe_config(algorithm: str, steps: int) -> TrainConfig:
     """The soap-mujoco cpu preset's configuration of ``algorithm`` on Ant at ``steps``
     steps, on Ant-v5 without the contact terms (``V3_LIKE``)."""
-    config = training_config(algorithm, "ant", {"eval_envs": 8, "total_steps": steps})
+    options = {**load_suite("soap-mujoco").presets["cpu"].options, "total_steps": steps}
+    config = training_config(algorithm, "ant", options)
     return config.replace(env_kwargs=tuple(config.env_kwargs) + V3_LIKE).validate()
 
 
